@@ -1,0 +1,61 @@
+"""The one exception tree of haptic-cbf.
+
+Every error the project raises on purpose derives from :class:`HapticCbfError`::
+
+    HapticCbfError
+    ├── ConfigError            a config file, key or value is wrong (names the key)
+    │   └── MapError           a map file is malformed (names the file, entry and field)
+    ├── DeviceError            the haptic device failed (drivers/ refines this subtree)
+    ├── LinkError              the MAVLink / MAVSDK link to the vehicle failed
+    └── EmulatorError          the built-in vehicle emulator was misused or misconfigured
+
+The control core never raises into the servo loop: a failed or infeasible QP is a
+*result* (``FilterResult.status``), not an exception.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "ConfigError",
+    "DeviceError",
+    "EmulatorError",
+    "HapticCbfError",
+    "LinkError",
+    "MapError",
+]
+
+
+class HapticCbfError(Exception):
+    """Base class of every error haptic-cbf raises on purpose."""
+
+
+class ConfigError(HapticCbfError, ValueError):
+    """A configuration file, key or value is invalid; the message names the key."""
+
+
+class MapError(ConfigError):
+    """A map file is malformed.
+
+    Attributes name where: ``source`` (file or map name), ``entry`` (e.g. ``rectangles[2]``)
+    and ``field`` (e.g. ``size``).
+    """
+
+    def __init__(self, source: str, entry: str, field: str, message: str) -> None:
+        self.source = source
+        self.entry = entry
+        self.field = field
+        self.detail = message
+        where = ".".join(part for part in (entry, field) if part)
+        super().__init__(f"{source}: {where}: {message}" if where else f"{source}: {message}")
+
+
+class DeviceError(HapticCbfError):
+    """The haptic device failed; drivers/ defines the concrete subclasses."""
+
+
+class LinkError(HapticCbfError):
+    """The link to the flight controller failed or delivered something unusable."""
+
+
+class EmulatorError(HapticCbfError):
+    """The vehicle emulator was misconfigured or misused."""
