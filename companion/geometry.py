@@ -100,10 +100,8 @@ class MapGeometry:
         n_local[is_out] = (outside * np.sign(local))[is_out] / safe_norm[is_out, None]
         rows = np.nonzero(~is_out)[0]
         n_local[rows, face[rows]] = np.where(local[rows, face[rows]] >= 0.0, 1.0, -1.0)
-        normal = np.stack(
-            [self.rect_cos * n_local[:, 0] - self.rect_sin * n_local[:, 1], self.rect_sin * n_local[:, 0] + self.rect_cos * n_local[:, 1]],
-            axis=1,
-        )
+        c, s = self.rect_cos, self.rect_sin
+        normal = np.stack([c * n_local[:, 0] - s * n_local[:, 1], s * n_local[:, 0] + c * n_local[:, 1]], axis=1)
         return dist, normal
 
     def circle_distances(self, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -1,0 +1,237 @@
+"""Barrier functions with analytic value, gradient and Hessian, and the CBF rows they give.
+
+Three kinds, each b(x) >= 0 on the safe side, x the vehicle centre (m, map NED frame):
+
+- **wall** (half-plane ``n.x >= offset``): b = n.x - offset - r_e, in metres; gradient n,
+  Hessian 0.
+- **circle** (pillar of radius R at c): b = |x - c| - (R + r_e), in metres: the distance
+  form of the paper's example x^2 + y^2 - r^2 (same zero set, but metric, so p means the
+  same for walls and pillars). Hessian (I - n n^T)/|x - c|.
+- **rectangle** (box of length L, width W, yaw psi at c): the paper's super-ellipse
+  around the Minkowski sum of box and vehicle disk, in the box frame q = R(psi)^T (x - c):
+
+      b = (|q1|/A)^(2A/r_e) + (|q2|/B)^(2B/r_e) - 1,   A = L/2 + r_e,  B = W/2 + r_e.
+
+  Choice of semi-axes: the paper's "a is the length of the rectangle plus the diameter
+  of the UAV" is read as the *full* axis L + 2 r_e, i.e. the semi-axis A = L/2 + r_e, so
+  that b = 0 exactly where the vehicle disk touches the middle of each side (the one
+  reading under which the zero set hugs the Minkowski sum). The exponents 2A/r_e >= 2
+  make the curve squarer for longer sides. Known approximation: the super-ellipse lies
+  inside the box grown by r_e, so it cuts the flat sides near the corners; for the paper's
+  hallway the worst penetration of the true grown box is 0.07 r_e - 0.09 r_e (2 cm at
+  r = 0.25 m). ``CBFParams.margin_m`` adds clearance where that matters.
+
+  Numerics: the terms are evaluated in the log domain, ln T_i = n_i ln(|q_i|/A_i),
+  combined with log-sum-exp, so nothing overflows; it is exact (analytic) while
+  T = T_1 + T_2 <= 1e150 and, beyond that (kilometres away from a large box), continues
+  as b = T_c (1 + ln(T/T_c)) - 1, which is finite, increasing and C^1 at the seam.
+  At q_i = 0 the term and its derivatives are exactly 0 (n_i > 2 because L, W > 0).
+
+r_e is the vehicle radius plus the safety margin. The rows for the QP (Sec. III-B):
+
+    b'' + 2p b' + p^2 b >= 0,   b' = g.v,   b'' = g.u + v^T H v
+    =>  g.u >= -v^T H v - 2p g.v - p^2 b
+
+are divided by |g| so every row is in m/s^2 along a unit normal. The kernels are compiled
+with numba and shared by the filter, the tests and the study; they are pure functions.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = [
+    "KIND_CIRCLE",
+    "KIND_RECTANGLE",
+    "KIND_WALL",
+    "LOG_T_CAP",
+    "assemble_rows",
+    "circle_barrier",
+    "evaluate_barrier",
+    "rectangle_barrier",
+    "wall_barrier",
+]
+
+KIND_WALL = 0
+KIND_RECTANGLE = 1
+KIND_CIRCLE = 2
+
+#: ln of the super-ellipse sum beyond which the barrier continues logarithmically.
+LOG_T_CAP = 345.0  # T_c = e^345 ~ 1e150
+
+
+@njit(cache=True, fastmath=False)
+def wall_barrier(
+    x: float, y: float, nx: float, ny: float, offset: float, r_e: float
+) -> tuple[float, float, float, float, float, float]:
+    """Wall: (b, g_x, g_y, H_xx, H_xy, H_yy); b in m."""
+    return nx * x + ny * y - offset - r_e, nx, ny, 0.0, 0.0, 0.0
+
+
+@njit(cache=True, fastmath=False)
+def circle_barrier(
+    x: float, y: float, cx: float, cy: float, radius: float, r_e: float
+) -> tuple[float, float, float, float, float, float]:
+    """Pillar: (b, g_x, g_y, H_xx, H_xy, H_yy); b = |x - c| - (R + r_e) in m."""
+    dx = x - cx
+    dy = y - cy
+    d = math.hypot(dx, dy)
+    if d < 1e-12:
+        # At the centre (deep in collision): any unit direction is a subgradient.
+        return -(radius + r_e), 1.0, 0.0, 0.0, 0.0, 0.0
+    nx = dx / d
+    ny = dy / d
+    return d - radius - r_e, nx, ny, (1.0 - nx * nx) / d, -nx * ny / d, (1.0 - ny * ny) / d
+
+
+@njit(cache=True, fastmath=False)
+def rectangle_barrier(
+    x: float,
+    y: float,
+    cx: float,
+    cy: float,
+    cos_yaw: float,
+    sin_yaw: float,
+    half_length: float,
+    half_width: float,
+    r_e: float,
+) -> tuple[float, float, float, float, float, float]:
+    """Box as the paper's super-ellipse: (b, g_x, g_y, H_xx, H_xy, H_yy), b dimensionless."""
+    dx = x - cx
+    dy = y - cy
+    q1 = cos_yaw * dx + sin_yaw * dy
+    q2 = -sin_yaw * dx + cos_yaw * dy
+    a1 = half_length + r_e
+    a2 = half_width + r_e
+    n1 = 2.0 * a1 / r_e
+    n2 = 2.0 * a2 / r_e
+    s1 = abs(q1) / a1
+    s2 = abs(q2) / a2
+    # log-terms; -inf marks an exactly-zero term
+    l1 = n1 * math.log(s1) if s1 > 0.0 else -math.inf
+    l2 = n2 * math.log(s2) if s2 > 0.0 else -math.inf
+    m = max(l1, l2)
+    if m == -math.inf:
+        # At the box centre: T = 0, b = -1, all derivatives vanish.
+        return -1.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    w1 = math.exp(l1 - m) if l1 > -math.inf else 0.0
+    w2 = math.exp(l2 - m) if l2 > -math.inf else 0.0
+    log_t = m + math.log(w1 + w2)
+    # normalised weights T_i / T
+    w1 = math.exp(l1 - log_t) if l1 > -math.inf else 0.0
+    w2 = math.exp(l2 - log_t) if l2 > -math.inf else 0.0
+    # (grad T)/T and (diag Hess T)/T in the box frame
+    g1 = n1 * w1 / q1 if w1 > 0.0 else 0.0
+    g2 = n2 * w2 / q2 if w2 > 0.0 else 0.0
+    h1 = n1 * (n1 - 1.0) * w1 / (q1 * q1) if w1 > 0.0 else 0.0
+    h2 = n2 * (n2 - 1.0) * w2 / (q2 * q2) if w2 > 0.0 else 0.0
+    if log_t <= LOG_T_CAP:
+        t = math.exp(log_t)
+        b = t - 1.0
+        scale = t
+        h12 = 0.0
+    else:
+        t_cap = math.exp(LOG_T_CAP)
+        b = t_cap * (1.0 + log_t - LOG_T_CAP) - 1.0
+        scale = t_cap
+        h12 = -g1 * g2
+        h1 = h1 - g1 * g1
+        h2 = h2 - g2 * g2
+    g1 *= scale
+    g2 *= scale
+    h1 *= scale
+    h2 *= scale
+    h12 *= scale
+    # rotate to the map frame: g_w = R g, H_w = R H R^T with R = [[c, -s], [s, c]]
+    c = cos_yaw
+    s = sin_yaw
+    gx = c * g1 - s * g2
+    gy = s * g1 + c * g2
+    hxx = c * c * h1 - 2.0 * c * s * h12 + s * s * h2
+    hyy = s * s * h1 + 2.0 * c * s * h12 + c * c * h2
+    hxy = c * s * (h1 - h2) + (c * c - s * s) * h12
+    return b, gx, gy, hxx, hxy, hyy
+
+
+@njit(cache=True)
+def evaluate_barrier(
+    kind: int, x: float, y: float, data: np.ndarray, r_e: float
+) -> tuple[float, float, float, float, float, float]:
+    """Dispatch on kind; ``data`` is one row of the packed obstacle table (see BarrierSet)."""
+    if kind == KIND_WALL:
+        return wall_barrier(x, y, data[0], data[1], data[2], r_e)
+    if kind == KIND_CIRCLE:
+        return circle_barrier(x, y, data[0], data[1], data[2], r_e)
+    return rectangle_barrier(x, y, data[0], data[1], data[2], data[3], data[4], data[5], r_e)
+
+
+@njit(cache=True)
+def assemble_rows(
+    position: np.ndarray,
+    velocity: np.ndarray,
+    u_ref: np.ndarray,
+    settings: np.ndarray,
+    kinds: np.ndarray,
+    data: np.ndarray,
+    candidates: np.ndarray,
+) -> tuple[int, float, np.ndarray, np.ndarray]:
+    """Evaluate the candidate barriers and build the CBF rows that can bind.
+
+    ``settings`` = (p, cull_accel, r_e, a_bind_override or 0). Returns
+    ``(code, a_bind, rows, barriers)``:
+
+    - ``code``: 0 if position, velocity or u_ref is not finite (nothing else is valid),
+      1 if u_ref satisfies every row (then it is the QP's solution), 2 otherwise;
+    - ``a_bind`` = max(cull_accel, |u_ref|, override): rows with h <= -a_bind cannot
+      bind for any |u| <= a_bind, cannot change the solution, and are left out;
+    - ``rows`` (4, m): g_hat_x, g_hat_y, h, id of each normalised row g_hat.u >= h
+      (``rows[:2].T`` is the Fortran-ordered G that piqp wants, ``rows[2]`` is h);
+    - ``barriers`` (k, 2): value b and id of every candidate evaluated.
+    """
+    n = candidates.shape[0]
+    px = position[0]
+    py = position[1]
+    vx = velocity[0]
+    vy = velocity[1]
+    ux = u_ref[0]
+    uy = u_ref[1]
+    if not (
+        math.isfinite(px) and math.isfinite(py) and math.isfinite(vx)
+        and math.isfinite(vy) and math.isfinite(ux) and math.isfinite(uy)
+    ):  # fmt: skip
+        return 0, 0.0, np.empty((4, 0)), np.empty((0, 2))
+    p = settings[0]
+    r_e = settings[2]
+    a_bind = max(settings[1], math.hypot(ux, uy), settings[3])
+    tmp = np.empty((4, n))
+    barriers = np.empty((n, 2))
+    rows = 0
+    ref_ok = True
+    for k in range(n):
+        i = candidates[k]
+        b, gx, gy, hxx, hxy, hyy = evaluate_barrier(kinds[i], px, py, data[i], r_e)
+        barriers[k, 0] = b
+        barriers[k, 1] = i
+        gn = math.hypot(gx, gy)
+        if gn < 1e-300:
+            continue
+        vhv = hxx * vx * vx + 2.0 * hxy * vx * vy + hyy * vy * vy
+        rhs = (-vhv - 2.0 * p * (gx * vx + gy * vy) - p * p * b) / gn
+        if rhs > -a_bind:
+            tmp[0, rows] = gx / gn
+            tmp[1, rows] = gy / gn
+            tmp[2, rows] = rhs
+            tmp[3, rows] = i
+            rows += 1
+            if gx * ux + gy * uy < rhs * gn:
+                ref_ok = False
+    out = np.empty((4, rows))
+    for j in range(rows):
+        out[0, j] = tmp[0, j]
+        out[1, j] = tmp[1, j]
+        out[2, j] = tmp[2, j]
+        out[3, j] = tmp[3, j]
+    return (1 if ref_ok else 2), a_bind, out, barriers

@@ -1,0 +1,391 @@
+"""The CBF safety filter: the safe acceleration nearest the operator's (paper Sec. III-B).
+
+    u* = argmin_u 1/2 |u - u_ref|^2   s.t.   b_i'' + 2p b_i' + p^2 b_i >= 0  for all i
+                                             (|u_k| <= accel_limit, optional)
+
+for the double integrator x'' = u, one row per barrier (see :mod:`companion.barriers`).
+
+**Culling without changing the answer.** A row g_hat.u >= h cannot bind at any u with
+|u| <= a when h <= -a, so such rows are left out (exact test, per barrier, in the numba
+kernel). ``a`` starts at max(cull_accel, |u_ref|); if the solution is larger, ``a`` is
+raised and the step repeated, so the culled QP always has the full QP's solution.
+Before that exact test a KD-tree query keeps only obstacles whose centre lies within
+``bound + n (a + 2 p |v|) / p^2 + 0.5 m`` (n: the super-ellipse exponent, 1 for
+pillars), the distance at which the row's normalised right-hand side, ~ -p^2 |q| / n
+along the box axes, falls below -a. Cost then grows with the obstacles *near* the
+vehicle, not with the map.
+
+**Failures are results, not exceptions.** Status ``relaxed``: the rows conflict
+(possible with the acceleration box or in tight corners); a second QP with one shared
+slack s >= 0 on every normalised row, min 1/2|u - u_ref|^2 + w/2 s^2, returns the
+least-violating command. Status ``fallback``: the solver failed or the input was not
+finite; u is the braking command -p v (clipped), never NaN.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from companion.barriers import KIND_CIRCLE, KIND_RECTANGLE, KIND_WALL, assemble_rows
+from companion.maps import Map
+from companion.params import CBFParams, CoreParams
+from companion.qp.piqp_adapter import PiqpDense
+from companion.qp.problem import Problem
+
+__all__ = ["BarrierSet", "CBFFilter", "FilterResult", "FilterStatus"]
+
+#: Obstacle counts up to this are evaluated exhaustively (cheaper than a tree query).
+_EXHAUSTIVE_BELOW = 64
+#: Row residual (m/s^2) below which a constraint counts as active.
+_ACTIVE_TOL = 1e-6
+_REACH_MARGIN_M = 0.5
+
+
+class FilterStatus(enum.Enum):
+    """How the filter produced ``u``."""
+
+    UNCONSTRAINED = "unconstrained"  #: u_ref already satisfies every constraint: u = u_ref
+    OPTIMAL = "optimal"  #: the CBF-QP's solution
+    RELAXED = "relaxed"  #: rows infeasible together: least-violating command (slack > 0)
+    FALLBACK = "fallback"  #: solver failure or non-finite input: braking command
+
+    @property
+    def safe(self) -> bool:
+        """True when ``u`` satisfies every CBF constraint."""
+        return self in (FilterStatus.UNCONSTRAINED, FilterStatus.OPTIMAL)
+
+
+@dataclass(slots=True)
+class FilterResult:
+    """One filter step (arrays in the map frame, m/s^2 for accelerations). Read-only.
+
+    ``barriers``/``barrier_ids``: every barrier evaluated this step and its value b
+    (m for walls and pillars, dimensionless for super-ellipses); ``constrained``: ids
+    whose row reached the QP (``G``, ``h``: those rows, G u >= h, unit normals);
+    ``active``: ids whose row binds at ``u``; ``slack``: the shared slack (m/s^2) of a
+    relaxed solve; ``solve_time_s``: wall time of the whole step (reporting only).
+    """
+
+    u: np.ndarray
+    u_ref: np.ndarray
+    status: FilterStatus
+    rows: np.ndarray  #: (4, m): g_hat_x, g_hat_y, h, id of each QP row
+    barrier_table: np.ndarray  #: (k, 2): value, id of each evaluated barrier
+    slack: float = 0.0
+    solve_time_s: float = 0.0
+    detail: str = ""
+
+    @property
+    def G(self) -> np.ndarray:  # noqa: N802 - the QP's conventional name
+        """(m, 2) unit row normals of G u >= h."""
+        return self.rows[:2].T
+
+    @property
+    def h(self) -> np.ndarray:
+        """(m,) right-hand sides of G u >= h (m/s^2)."""
+        return self.rows[2]
+
+    @property
+    def constrained(self) -> np.ndarray:
+        """Ids of the barriers whose row reached the QP."""
+        return self.rows[3].astype(np.int64)
+
+    @property
+    def active(self) -> np.ndarray:
+        """Ids of the barriers whose row is tight at ``u`` (within 1e-6 m/s^2)."""
+        residual = self.G @ self.u + self.slack - self.h
+        return self.constrained[residual <= _ACTIVE_TOL]
+
+    @property
+    def barriers(self) -> np.ndarray:
+        """Values of the evaluated barriers."""
+        return self.barrier_table[:, 0]
+
+    @property
+    def barrier_ids(self) -> np.ndarray:
+        """Ids of the evaluated barriers."""
+        return self.barrier_table[:, 1].astype(np.int64)
+
+    @property
+    def min_barrier(self) -> float:
+        """Smallest evaluated barrier value (inf if none was near)."""
+        return float(self.barrier_table[:, 0].min()) if self.barrier_table.shape[0] else math.inf
+
+
+_EMPTY_ROWS = np.zeros((4, 0))
+_EMPTY_TABLE = np.zeros((0, 2))
+
+
+class BarrierSet:
+    """A map's walls, boxes and pillars packed for the kernels, with a spatial index.
+
+    Ids: walls first, then rectangles, then circles, in map order; ``names[id]``.
+    """
+
+    def __init__(self, m: Map, radius_m: float) -> None:
+        walls = m.all_walls()
+        self.radius_m = float(radius_m)
+        n_w, n_r, n_c = len(walls), len(m.rectangles), len(m.circles)
+        count = n_w + n_r + n_c
+        self.kinds = np.empty(count, dtype=np.int64)
+        self.data = np.zeros((count, 6))
+        self.names: list[str] = []
+        for i, w in enumerate(walls):
+            self.kinds[i] = KIND_WALL
+            self.data[i, :3] = (w.normal[0], w.normal[1], w.offset)
+            self.names.append(f"wall:{w.name or i}")
+        for j, r in enumerate(m.rectangles):
+            i = n_w + j
+            self.kinds[i] = KIND_RECTANGLE
+            self.data[i] = (r.center[0], r.center[1], math.cos(r.yaw), math.sin(r.yaw), r.size[0] / 2, r.size[1] / 2)
+            self.names.append(f"rectangle:{r.name or j}")
+        for j, c in enumerate(m.circles):
+            i = n_w + n_r + j
+            self.kinds[i] = KIND_CIRCLE
+            self.data[i, :3] = (c.center[0], c.center[1], c.radius)
+            self.names.append(f"circle:{c.name or j}")
+        self.wall_ids = np.arange(n_w, dtype=np.int64)
+        self.obstacle_ids = np.arange(n_w, count, dtype=np.int64)
+        self.all_ids = np.arange(count, dtype=np.int64)
+        # Spatial index over obstacle centres: bound radius and super-ellipse exponent.
+        r_e = self.radius_m
+        centers = np.zeros((count - n_w, 2))
+        bound = np.zeros(count - n_w)
+        exponent = np.ones(count - n_w)
+        for k, i in enumerate(self.obstacle_ids.tolist()):
+            centers[k] = self.data[i, :2]
+            if self.kinds[i] == KIND_RECTANGLE:
+                a1 = self.data[i, 4] + r_e
+                a2 = self.data[i, 5] + r_e
+                bound[k] = math.hypot(a1, a2)
+                exponent[k] = 2.0 * max(a1, a2) / r_e
+            else:
+                bound[k] = self.data[i, 2] + r_e
+        self._bound_max = float(bound.max(initial=0.0))
+        self._exponent_max = float(exponent.max(initial=1.0))
+        self._tree = cKDTree(centers) if len(centers) >= _EXHAUSTIVE_BELOW else None
+        #: True when every barrier is evaluated every step (small maps).
+        self.exhaustive = self._tree is None
+
+    def __len__(self) -> int:
+        return len(self.kinds)
+
+    def candidates(self, px: float, py: float, reach: float) -> np.ndarray:
+        """Ids that may bind: all walls plus obstacles whose centre is within the reach."""
+        if self._tree is None:
+            return self.all_ids
+        radius = self._bound_max + self._exponent_max * reach + _REACH_MARGIN_M
+        near = self._tree.query_ball_point((px, py), radius, return_sorted=False)
+        if not near:
+            return self.wall_ids
+        return np.concatenate((self.wall_ids, self.obstacle_ids[np.asarray(near, dtype=np.int64)]))
+
+
+class CBFFilter:
+    """Second-order CBF filter over a map: ``solve(position, velocity, u_ref)``.
+
+    Arrays are in the map frame (NED x, y), metres and seconds; only the first two
+    components of position and velocity are used (fixed flight altitude).
+    """
+
+    def __init__(self, map: Map, params: CoreParams | CBFParams | None = None) -> None:
+        if isinstance(params, CoreParams):
+            cbf, radius = params.cbf, params.vehicle_radius_m
+        else:
+            cbf, radius = (params or CBFParams()), None
+        self.map = map
+        self.params: CBFParams = cbf
+        self.radius_m = float(radius if radius is not None else map.vehicle_radius_m)
+        self.barriers = BarrierSet(map, self.radius_m)
+        self._r_e = self.radius_m + cbf.margin_m
+        self._settings = np.array((cbf.p, cbf.cull_accel, self._r_e, 0.0))
+        self._kinds = self.barriers.kinds
+        self._data = self.barriers.data
+        self._exhaustive = self.barriers.exhaustive
+        self._qp: dict[int, PiqpDense] = {}
+        self._qp_slack: dict[int, PiqpDense] = {}
+        self._eye = np.eye(2)
+        self._slack_P = np.diag([1.0, 1.0, cbf.slack_weight])
+        self._lb: np.ndarray | None = None
+        self._ub: np.ndarray | None = None
+        self._lb3 = np.array([-np.inf, -np.inf, 0.0])
+        self._ub3: np.ndarray | None = None
+        if cbf.accel_limit is not None:
+            lim = cbf.accel_limit
+            self._lb = np.array([-lim, -lim])
+            self._ub = np.array([lim, lim])
+            self._lb3 = np.array([-lim, -lim, 0.0])
+            self._ub3 = np.array([lim, lim, np.inf])
+
+    @property
+    def names(self) -> list[str]:
+        """Barrier names by id."""
+        return self.barriers.names
+
+    def _candidates(self, position: np.ndarray, velocity: np.ndarray, u_ref: np.ndarray, a_min: float) -> np.ndarray:
+        if self._exhaustive:
+            return self.barriers.all_ids
+        p = self.params.p
+        a = max(self.params.cull_accel, math.hypot(u_ref[0], u_ref[1]), a_min)
+        speed = math.hypot(velocity[0], velocity[1])
+        if not (math.isfinite(a) and math.isfinite(speed)):
+            return self.barriers.wall_ids  # the kernel reports the bad input
+        return self.barriers.candidates(float(position[0]), float(position[1]), (a + 2.0 * p * speed) / (p * p))
+
+    def problem(
+        self, position: np.ndarray, velocity: np.ndarray, u_ref: np.ndarray, *, cull: bool = True
+    ) -> tuple[Problem, np.ndarray]:
+        """The QP this filter solves (G u >= h), and the barrier id of each row.
+
+        With ``cull=False`` every barrier of the map gets a row (for independent checks).
+        """
+        position, velocity, u_ref = _as_vectors(position, velocity, u_ref)
+        settings = self._settings.copy()
+        if cull:
+            ids = self._candidates(position, velocity, u_ref, 0.0)
+        else:
+            ids = self.barriers.all_ids
+            settings[3] = math.inf
+        code, _, rows, _ = assemble_rows(position, velocity, u_ref, settings, self._kinds, self._data, ids)
+        if code == 0:
+            raise ValueError("position, velocity and u_ref must be finite")
+        problem = Problem(self._eye, -u_ref[:2], rows[:2].T.copy(), rows[2].copy(), self._lb, self._ub)
+        return problem, rows[3].astype(np.int64)
+
+    # ----------------------------------------------------------------- solve
+    def solve(self, position: np.ndarray, velocity: np.ndarray, u_ref: np.ndarray) -> FilterResult:
+        """Safe acceleration (m/s^2) nearest ``u_ref`` for the state (m, m/s). Never raises.
+
+        This is the 1 kHz hot path: kept flat on purpose (each Python-level call or
+        attribute lookup here costs a measurable fraction of the QP itself).
+        """
+        t0 = time.perf_counter()
+        if not (
+            type(position) is np.ndarray and type(velocity) is np.ndarray and type(u_ref) is np.ndarray
+            and position.dtype == _F64 and velocity.dtype == _F64 and u_ref.dtype == _F64
+            and position.ndim == 1 and velocity.ndim == 1 and u_ref.ndim == 1
+        ):  # fmt: skip
+            try:
+                position, velocity, u_ref = _as_vectors(position, velocity, u_ref)
+            except (TypeError, ValueError) as exc:
+                return self._fallback(None, None, t0, f"bad input: {exc}")
+        elif position.shape[0] < 2 or velocity.shape[0] < 2 or u_ref.shape[0] < 2:
+            return self._fallback(None, None, t0, "bad input: vectors need 2 or 3 components")
+        settings = self._settings
+        settings[3] = 0.0
+        ids = self.barriers.all_ids if self._exhaustive else self._candidates(position, velocity, u_ref, 0.0)
+        code, a_bind, rows, table = assemble_rows(position, velocity, u_ref, settings, self._kinds, self._data, ids)
+        if code == 1 and self._lb is None:
+            # u_ref satisfies every row: it is the QP's solution, no solve needed.
+            result = FilterResult(u_ref[:2], u_ref[:2], FilterStatus.UNCONSTRAINED, rows, table)
+        elif code == 0:
+            return self._fallback(velocity, u_ref, t0, "non-finite position, velocity or u_ref")
+        else:
+            ref = u_ref[:2]
+            m = rows.shape[1]
+            qp = self._qp.get(m)
+            if self._lb is None and qp is not None:
+                found, x = qp.solve_rows(-ref, rows[:2].T, rows[2])
+                if found and math.isfinite(x[0]) and math.isfinite(x[1]):
+                    result = FilterResult(x, ref, FilterStatus.OPTIMAL, rows, table)
+                else:
+                    result = self._solve_rows(ref, rows, table, velocity)
+            else:
+                result = self._solve_rows(ref, rows, table, velocity)
+            u = result.u
+            norm_u = math.hypot(u[0], u[1])
+            if norm_u > a_bind and result.status is not FilterStatus.FALLBACK:
+                result = self._solve_widened(position, velocity, u_ref, norm_u)
+        result.solve_time_s = time.perf_counter() - t0
+        return result
+
+    def _solve_widened(
+        self, position: np.ndarray, velocity: np.ndarray, u_ref: np.ndarray, norm_u: float
+    ) -> FilterResult:
+        """Redo a step whose |u| exceeded the culling acceleration, with a wider reach."""
+        settings = self._settings
+        for _ in range(3):
+            a_min = 2.0 * norm_u
+            settings[3] = a_min
+            ids = self._candidates(position, velocity, u_ref, a_min)
+            code, a_bind, rows, table = assemble_rows(
+                position, velocity, u_ref, settings, self._kinds, self._data, ids
+            )
+            if code == 1 and self._within_bounds(u_ref):
+                return FilterResult(u_ref[:2], u_ref[:2], FilterStatus.UNCONSTRAINED, rows, table)
+            result = self._solve_rows(u_ref[:2], rows, table, velocity)
+            norm_u = math.hypot(result.u[0], result.u[1])
+            if norm_u <= a_bind or result.status is FilterStatus.FALLBACK:
+                break
+        settings[3] = 0.0
+        return result
+
+    def _within_bounds(self, u: np.ndarray) -> bool:
+        lim = self.params.accel_limit
+        return lim is None or (abs(u[0]) <= lim and abs(u[1]) <= lim)
+
+    def _solve_rows(self, u_ref: np.ndarray, rows: np.ndarray, table: np.ndarray, velocity: np.ndarray) -> FilterResult:
+        m = rows.shape[1]
+        if m == 0:  # only the acceleration box is active
+            return FilterResult(np.clip(u_ref, self._lb, self._ub), u_ref, FilterStatus.OPTIMAL, rows, table)
+        G = rows[:2].T
+        h = rows[2]
+        qp = self._qp.get(m)
+        if qp is None:
+            qp = self._qp[m] = PiqpDense(self._eye, m)
+        if self._lb is None:
+            found, x = qp.solve_rows(-u_ref, G, h)
+            status = "solved" if found else "not solved"
+        else:
+            found, status, x, _, _ = qp.solve(-u_ref, G, h, self._lb, self._ub)
+        if found and math.isfinite(x[0]) and math.isfinite(x[1]):
+            return FilterResult(x, u_ref, FilterStatus.OPTIMAL, rows, table)
+        # Infeasible or failed: least-violating command with one shared slack.
+        qps = self._qp_slack.get(m)
+        if qps is None:
+            qps = self._qp_slack[m] = PiqpDense(self._slack_P, m, max_iter=200)
+        Gs = np.empty((m, 3))
+        Gs[:, :2] = G
+        Gs[:, 2] = 1.0
+        found2, status2, xs, _, _ = qps.solve(np.array((-u_ref[0], -u_ref[1], 0.0)), Gs, h, self._lb3, self._ub3)
+        if found2 and all(math.isfinite(v) for v in xs):
+            slack = float(max(xs[2], 0.0))
+            detail = f"primary QP {status}"
+            return FilterResult(xs[:2].copy(), u_ref, FilterStatus.RELAXED, rows, table, slack, 0.0, detail)
+        return self._fallback(velocity, u_ref, 0.0, f"QP {status}, slack QP {status2}")
+
+    def _fallback(self, velocity: np.ndarray | None, u_ref: np.ndarray | None, t0: float, why: str) -> FilterResult:
+        """Braking command -p v (clipped to the acceleration limit); zero if v is unusable."""
+        p = self.params.p
+        brake = np.zeros(2)
+        if velocity is not None and math.isfinite(velocity[0]) and math.isfinite(velocity[1]):
+            brake = np.array((-p * velocity[0], -p * velocity[1]))
+        limit = self.params.accel_limit if self.params.accel_limit is not None else self.params.cull_accel
+        norm = math.hypot(brake[0], brake[1])
+        if norm > limit:
+            brake *= limit / norm
+        ref = np.zeros(2)
+        if u_ref is not None and math.isfinite(u_ref[0]) and math.isfinite(u_ref[1]):
+            ref = np.array(u_ref[:2], dtype=float)
+        elapsed = time.perf_counter() - t0 if t0 else 0.0
+        return FilterResult(brake, ref, FilterStatus.FALLBACK, _EMPTY_ROWS, _EMPTY_TABLE, 0.0, elapsed, why)
+
+
+_F64 = np.dtype(np.float64)
+
+
+def _as_vectors(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+    """float64 views of the inputs, each with at least two components."""
+    out = []
+    for a in arrays:
+        v = a if (type(a) is np.ndarray and a.dtype == np.float64) else np.asarray(a, dtype=np.float64)
+        if v.ndim != 1 or v.shape[0] < 2:
+            raise ValueError(f"expected a vector of 2 or 3 components, got shape {v.shape}")
+        out.append(v)
+    return tuple(out)

@@ -1,0 +1,106 @@
+"""Rate control: stylus displacement to velocity command, and forces back to the device.
+
+Frames:
+
+- **device** (OpenHaptics convention): x to the operator's right, y up, z towards the
+  operator; metres from the workspace centre, newtons.
+- **body** (first-person): forward, right. Stylus forward (away from the operator, -z)
+  commands motion along the camera, stylus right (+x) to the camera's right.
+- **world**: the map's NED horizontal frame (x north, y east); yaw psi from north
+  towards east. forward = (cos psi, sin psi), right = (-sin psi, cos psi).
+
+The mapping (paper Sec. IV-A): the planar displacement d = (forward, right) of the
+stylus beyond a 1 cm dead-zone maps to speed (|d| - dead_zone) / gain with gain 2 cm per
+m/s, along d, saturated at ``max_speed``; two buttons command yaw at +-0.038 rad/s
+(button 0 counter-clockwise seen from above, i.e. negative NED yaw rate; button 1
+clockwise). u_ref = (v_c - v) / horizon (see :class:`~companion.params.TeleopParams`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.params import TeleopParams
+
+__all__ = [
+    "VelocityCommand",
+    "body_to_world",
+    "reference_acceleration",
+    "safe_velocity",
+    "stylus_to_velocity",
+    "world_force_to_device",
+    "world_to_body",
+    "yaw_rate_command",
+]
+
+
+@dataclass(frozen=True, slots=True)
+class VelocityCommand:
+    """A velocity command: ``velocity`` (m/s, world NED x, y), ``body`` (m/s, forward,
+    right), ``in_dead_zone`` (the stylus is inside the dead-zone: a hover command)."""
+
+    velocity: np.ndarray
+    body: np.ndarray
+    in_dead_zone: bool
+
+
+def body_to_world(vector_body: np.ndarray, yaw: float) -> np.ndarray:
+    """(forward, right) -> (north, east) for the vehicle's yaw (rad)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    f, r = float(vector_body[0]), float(vector_body[1])
+    return np.array((c * f - s * r, s * f + c * r))
+
+
+def world_to_body(vector_world: np.ndarray, yaw: float) -> np.ndarray:
+    """(north, east) -> (forward, right) for the vehicle's yaw (rad)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    n, e = float(vector_world[0]), float(vector_world[1])
+    return np.array((c * n + s * e, -s * n + c * e))
+
+
+def stylus_to_velocity(stylus_device: np.ndarray, yaw: float, params: TeleopParams) -> VelocityCommand:
+    """Velocity command (m/s, world) from the stylus position (m, device frame).
+
+    Non-finite input gives a zero command flagged ``in_dead_zone=False`` with NaN-free
+    arrays; the service treats a non-finite sample as a device fault before this.
+    """
+    forward = -float(stylus_device[2])
+    right = float(stylus_device[0])
+    if not (math.isfinite(forward) and math.isfinite(right) and math.isfinite(yaw)):
+        return VelocityCommand(np.zeros(2), np.zeros(2), False)
+    distance = math.hypot(forward, right)
+    if distance <= params.dead_zone_m:
+        return VelocityCommand(np.zeros(2), np.zeros(2), True)
+    speed = min((distance - params.dead_zone_m) / params.gain_m_per_mps, params.max_speed)
+    body = np.array((forward, right)) * (speed / distance)
+    return VelocityCommand(body_to_world(body, yaw), body, False)
+
+
+def yaw_rate_command(ccw_pressed: bool, cw_pressed: bool, params: TeleopParams) -> float:
+    """Yaw rate (rad/s, NED: positive clockwise seen from above); both or none -> 0."""
+    if ccw_pressed == cw_pressed:
+        return 0.0
+    return -params.yaw_rate if ccw_pressed else params.yaw_rate
+
+
+def reference_acceleration(v_command: np.ndarray, v_vehicle: np.ndarray, params: TeleopParams) -> np.ndarray:
+    """u_ref = (v_c - v) / horizon (m/s^2)."""
+    h = params.horizon_s
+    return np.array(
+        ((float(v_command[0]) - float(v_vehicle[0])) / h, (float(v_command[1]) - float(v_vehicle[1])) / h)
+    )
+
+
+def safe_velocity(v_vehicle: np.ndarray, u_safe: np.ndarray, params: TeleopParams) -> np.ndarray:
+    """The velocity command that realises u_safe over the horizon: v + u_safe * horizon (m/s)."""
+    h = params.horizon_s
+    return np.array((float(v_vehicle[0]) + float(u_safe[0]) * h, float(v_vehicle[1]) + float(u_safe[1]) * h))
+
+
+def world_force_to_device(force_world: np.ndarray, yaw: float) -> np.ndarray:
+    """A world-frame horizontal force (N) as a device-frame force (N, x right, y up, z to operator)."""
+    f, r = world_to_body(force_world, yaw)
+    return np.array((r, 0.0, -f))
