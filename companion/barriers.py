@@ -18,7 +18,7 @@ Three kinds, each b(x) >= 0 on the safe side, x the vehicle centre (m, map NED f
   reading under which the zero set hugs the Minkowski sum). The exponents 2A/r_e >= 2
   make the curve squarer for longer sides. Known approximation: the super-ellipse lies
   inside the box grown by r_e, so it cuts the flat sides near the corners; for the paper's
-  hallway the worst penetration of the true grown box is 0.07 r_e - 0.09 r_e (2 cm at
+  hallway the worst penetration of the true grown box is 0.072 r_e - 0.084 r_e (2 cm at
   r = 0.25 m). ``CBFParams.margin_m`` adds clearance where that matters.
 
   Numerics: the terms are evaluated in the log domain, ln T_i = n_i ln(|q_i|/A_i),

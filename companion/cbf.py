@@ -228,6 +228,16 @@ class CBFFilter:
         """Barrier names by id."""
         return self.barriers.names
 
+    def barrier_values(self, position: np.ndarray) -> np.ndarray:
+        """Every barrier's value at ``position`` (m), indexed by id (no culling)."""
+        pos = np.asarray(position, dtype=np.float64)
+        settings = self._settings.copy()
+        settings[3] = math.inf
+        zero = np.zeros(2)
+        _, _, _, table = assemble_rows(pos, zero, zero, settings, self._kinds, self._data, self.barriers.all_ids)
+        values: np.ndarray = table[:, 0]
+        return values
+
     def _candidates(self, position: np.ndarray, velocity: np.ndarray, u_ref: np.ndarray, a_min: float) -> np.ndarray:
         if self._exhaustive:
             return self.barriers.all_ids

@@ -2,7 +2,9 @@
 ``h_l <= G x <= h_u`` (a positional ``h`` would land in the lower bound), wants
 Fortran-ordered dense matrices, and must be given finite row bounds (rows whose both
 bounds are infinite are zeroed internally and can stall the solver), so one-sided rows
-get ``h_u = +inf`` only.
+get ``h_u = +inf`` only. Its default termination looks at primal and dual residuals
+only; without ``check_duality_gap`` it stops with complementarity unconverged and a
+solution ~1e-5 off along nearly tangent rows, so the gap check is switched on here.
 """
 
 from __future__ import annotations
@@ -43,6 +45,9 @@ class PiqpDense:
         settings.verbose = False
         settings.compute_timings = False
         settings.max_iter = max_iter
+        settings.check_duality_gap = True
+        settings.eps_duality_gap_abs = 1e-12
+        settings.eps_duality_gap_rel = 1e-12
         self._P = np.asfortranarray(P, dtype=float)
         self._G = np.zeros((self.m, self.n), order="F")
         self._h_u = np.full(self.m, np.inf)

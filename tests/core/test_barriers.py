@@ -1,0 +1,163 @@
+"""Barrier kernels: analytic gradients/Hessians against finite differences, numerics far away."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.barriers import LOG_T_CAP, circle_barrier, rectangle_barrier, wall_barrier
+
+R_E = 0.25
+
+
+def fd_check(fn, x: float, y: float, step: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(analytic grad, fd grad, analytic Hessian, fd Hessian from analytic gradients)."""
+    b, gx, gy, hxx, hxy, hyy = fn(x, y)
+    g = np.array([gx, gy])
+    H = np.array([[hxx, hxy], [hxy, hyy]])
+    fd_g = np.array(
+        [(fn(x + step, y)[0] - fn(x - step, y)[0]) / (2 * step), (fn(x, y + step)[0] - fn(x, y - step)[0]) / (2 * step)]
+    )
+    col_x = (np.array(fn(x + step, y)[1:3]) - np.array(fn(x - step, y)[1:3])) / (2 * step)
+    col_y = (np.array(fn(x, y + step)[1:3]) - np.array(fn(x, y - step)[1:3])) / (2 * step)
+    fd_H = np.column_stack([col_x, col_y])
+    return g, fd_g, H, fd_H
+
+
+def assert_close(a: np.ndarray, b: np.ndarray, scale: float, rtol: float = 1e-5) -> None:
+    assert np.all(np.abs(a - b) <= rtol * max(scale, 1.0)), (a, b)
+
+
+def test_wall_gradient_and_value() -> None:
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        angle = rng.uniform(-math.pi, math.pi)
+        n = (math.cos(angle), math.sin(angle))
+        offset = rng.uniform(-5, 5)
+        x, y = rng.uniform(-10, 10, 2)
+        b = wall_barrier(x, y, n[0], n[1], offset, R_E)
+        assert b[0] == pytest.approx(n[0] * x + n[1] * y - offset - R_E)
+        fn = lambda px, py: wall_barrier(px, py, n[0], n[1], offset, R_E)  # noqa: E731
+        g, fd_g, H, fd_H = fd_check(fn, x, y)
+        assert_close(g, fd_g, 1.0)
+        assert np.all(H == 0.0)
+
+
+def test_circle_gradient_and_hessian_match_finite_differences() -> None:
+    rng = np.random.default_rng(2)
+    for _ in range(300):
+        cx, cy = rng.uniform(-5, 5, 2)
+        radius = rng.uniform(0.1, 2.0)
+        # points outside the pillar and off its centre
+        angle = rng.uniform(-math.pi, math.pi)
+        dist = rng.uniform(0.05, 20.0)
+        x, y = cx + dist * math.cos(angle), cy + dist * math.sin(angle)
+        fn = lambda px, py: circle_barrier(px, py, cx, cy, radius, R_E)  # noqa: E731
+        assert fn(x, y)[0] == pytest.approx(dist - radius - R_E)
+        g, fd_g, H, fd_H = fd_check(fn, x, y)
+        assert_close(g, fd_g, 1.0)
+        assert_close(H, fd_H, float(np.abs(H).max()), rtol=1e-4)
+
+
+def random_rectangle(rng: np.random.Generator) -> tuple[float, ...]:
+    yaw = rng.uniform(-math.pi, math.pi)
+    return (
+        rng.uniform(-5, 5),
+        rng.uniform(-5, 5),
+        math.cos(yaw),
+        math.sin(yaw),
+        rng.uniform(0.1, 3.0),
+        rng.uniform(0.1, 3.0),
+    )
+
+
+def test_rectangle_gradient_and_hessian_match_finite_differences_rotated() -> None:
+    rng = np.random.default_rng(3)
+    checked = 0
+    while checked < 400:
+        cx, cy, c, s, hl, hw = random_rectangle(rng)
+        fn = lambda px, py: rectangle_barrier(px, py, cx, cy, c, s, hl, hw, R_E)  # noqa: E731
+        # sample near the zero set up to a few metres out, in the box frame then rotated
+        q = rng.uniform(-1.0, 1.0, 2) * np.array([hl + R_E, hw + R_E]) * rng.uniform(0.5, 2.0)
+        if np.min(np.abs(q)) < 1e-3:
+            continue  # |q_i| -> 0 has its own test; keep the fd step away from the kink-free axis
+        x = cx + c * q[0] - s * q[1]
+        y = cy + s * q[0] + c * q[1]
+        b, *_ = fn(x, y)
+        if abs(b) > 1e6:
+            continue
+        step = 1e-6 * max(1.0, math.hypot(q[0], q[1]))
+        g, fd_g, H, fd_H = fd_check(fn, x, y, step)
+        assert_close(g, fd_g, float(np.abs(g).max()), rtol=1e-4)
+        assert_close(H, fd_H, float(np.abs(H).max()), rtol=1e-3)
+        checked += 1
+
+
+def test_rectangle_zero_set_touches_the_sides_at_their_middles() -> None:
+    # A 4 m x 1 m box at the origin, yaw 30 deg: b = 0 where the vehicle disk touches a side's middle.
+    yaw = math.radians(30.0)
+    c, s = math.cos(yaw), math.sin(yaw)
+    for local in ((2.0 + R_E, 0.0), (-(2.0 + R_E), 0.0), (0.0, 0.5 + R_E), (0.0, -(0.5 + R_E))):
+        x = c * local[0] - s * local[1]
+        y = s * local[0] + c * local[1]
+        assert rectangle_barrier(x, y, 0.0, 0.0, c, s, 2.0, 0.5, R_E)[0] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_rectangle_is_finite_and_smooth_far_away_and_on_the_axes() -> None:
+    # a long wall-like box: exponent 2 * 25.25 / 0.25 = 202, (1000/25.25)^202 overflows float64
+    for hl, hw in ((25.0, 0.25), (4.0, 0.25), (0.1, 0.1)):
+        for angle in np.linspace(-math.pi, math.pi, 37):
+            x, y = 1000.0 * math.cos(angle), 1000.0 * math.sin(angle)
+            out = rectangle_barrier(x, y, 0.0, 0.0, 1.0, 0.0, hl, hw, R_E)
+            assert all(math.isfinite(v) for v in out), (hl, hw, angle, out)
+            assert out[0] > 0.0
+        # on the axes (|q1| = 0 or |q2| = 0), inside and outside
+        for x, y in ((0.0, 0.3), (0.0, 5.0), (0.0, -700.0), (0.2, 0.0), (40.0, 0.0), (0.0, 0.0)):
+            out = rectangle_barrier(x, y, 0.0, 0.0, 1.0, 0.0, hl, hw, R_E)
+            assert all(math.isfinite(v) for v in out), (x, y, out)
+    # gradient direction continuous across the seam of the far continuation
+    hl, hw = 25.0, 0.25
+    n1 = 2 * (hl + R_E) / R_E
+    x_seam = (hl + R_E) * math.exp(LOG_T_CAP / n1)
+    below = rectangle_barrier(x_seam * (1 - 1e-9), 0.0, 0.0, 0.0, 1.0, 0.0, hl, hw, R_E)
+    above = rectangle_barrier(x_seam * (1 + 1e-9), 0.0, 0.0, 0.0, 1.0, 0.0, hl, hw, R_E)
+    assert above[0] == pytest.approx(below[0], rel=1e-6)
+    assert above[1] == pytest.approx(below[1], rel=1e-6)
+
+
+def test_rectangle_barrier_is_negative_inside_and_positive_outside() -> None:
+    rng = np.random.default_rng(4)
+    for _ in range(500):
+        hl, hw = rng.uniform(0.1, 3.0, 2)
+        q = rng.uniform(-5, 5, 2)
+        b = rectangle_barrier(q[0], q[1], 0.0, 0.0, 1.0, 0.0, hl, hw, R_E)[0]
+        inside_box = abs(q[0]) <= hl and abs(q[1]) <= hw
+        outside_grown_box = abs(q[0]) > hl + R_E or abs(q[1]) > hw + R_E
+        if inside_box:
+            assert b < 0.0
+        if outside_grown_box:
+            assert b > 0.0
+
+
+def test_documented_super_ellipse_penetration_bound_holds_on_the_paper_hallway() -> None:
+    """The zero set cuts into the true grown box by at most 0.085 r (docstring of barriers)."""
+    from companion.maps import load_map
+
+    hallway = load_map("paper_hallway")
+    for rect in hallway.rectangles:
+        hl, hw = rect.size[0] / 2, rect.size[1] / 2
+        worst = 0.0
+        for theta in np.linspace(0.0, 2 * math.pi, 2000, endpoint=False):
+            d = (math.cos(theta), math.sin(theta))
+            lo, hi = 0.0, 50.0
+            for _ in range(50):  # bisection for the zero crossing along the ray
+                mid = 0.5 * (lo + hi)
+                if rectangle_barrier(mid * d[0], mid * d[1], 0.0, 0.0, 1.0, 0.0, hl, hw, R_E)[0] < 0.0:
+                    lo = mid
+                else:
+                    hi = mid
+            ex = np.maximum(np.abs(np.array(d) * hi) - (hl, hw), 0.0)
+            worst = min(worst, math.hypot(ex[0], ex[1]) - R_E)
+        assert -0.085 * R_E <= worst < -0.05 * R_E, (rect.name, worst)

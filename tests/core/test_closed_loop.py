@@ -1,0 +1,121 @@
+"""Closed-loop safety: a double integrator driven by the filtered command never leaves
+the safe set, even when the operator pushes straight into walls and corners."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from companion.cbf import CBFFilter, FilterStatus
+from companion.maps import load_map
+from companion.params import CBFParams
+
+HALLWAY = load_map("paper_hallway")
+PILLARS = load_map("pillar_room")
+FILTERS = {
+    (name, p): CBFFilter(m, CBFParams(p=p)) for name, m in (("hallway", HALLWAY), ("pillars", PILLARS)) for p in (1.0, 2.0, 4.0)
+}
+DT = 1e-3  # s, the service's servo period
+
+
+def attractors(m) -> list[np.ndarray]:
+    """Points to push at: outer corners, wall midpoints, box corners and pillar centres."""
+    b = m.boundary
+    pts = [
+        (b.north_min, b.east_min), (b.north_min, b.east_max), (b.north_max, b.east_min), (b.north_max, b.east_max),
+        (b.north_min, (b.east_min + b.east_max) / 2), ((b.north_min + b.north_max) / 2, b.east_max),
+    ]  # fmt: skip
+    for r in m.rectangles:
+        c, s = math.cos(r.yaw), math.sin(r.yaw)
+        for sx in (-1, 1):
+            for sy in (-1, 1):
+                lx, ly = sx * r.size[0] / 2, sy * r.size[1] / 2
+                pts.append((r.center[0] + c * lx - s * ly, r.center[1] + s * lx + c * ly))
+    pts.extend(c.center for c in m.circles)
+    return [np.array(p, dtype=float) for p in pts]
+
+
+def stoppable_velocity(f: CBFFilter, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
+    """Scale vel down until b' + p b >= 0 for every barrier (the HOCBF's initial condition)."""
+    for _ in range(60):
+        result = f.solve(pos, vel, np.zeros(2))
+        table = result.barrier_table
+        ok = True
+        for value, bid in table:
+            # b' = g . v; g from the kernel via a finite difference of values (cheap and exact enough)
+            eps = 1e-6
+            b_plus = f.barrier_values(pos + eps * vel / max(np.linalg.norm(vel), 1e-12))[int(bid)]
+            b_dot = (b_plus - value) / eps * np.linalg.norm(vel)
+            if b_dot + f.params.p * value < 0.0:
+                ok = False
+                break
+        if ok:
+            return vel
+        vel = vel * 0.7
+    return np.zeros(2)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    which=st.sampled_from(sorted(FILTERS)),
+    seed=st.integers(0, 2**31 - 1),
+    push=st.floats(5.0, 60.0),
+)
+def test_pushing_into_walls_and_corners_never_violates_a_barrier(which, seed, push) -> None:
+    f = FILTERS[which]
+    m = f.map
+    rng = np.random.default_rng(seed)
+    b = m.boundary
+    while True:
+        pos = rng.uniform((b.north_min, b.east_min), (b.north_max, b.east_max))
+        if m.clearance(pos) > m.vehicle_radius_m + 0.02:
+            break
+    vel = stoppable_velocity(f, pos, rng.normal(size=2) * 1.5)
+    targets = attractors(m)
+    target = targets[rng.integers(len(targets))]
+    worst = math.inf
+    held_back = 0.0
+    for _ in range(2500):  # 2.5 s of flight at 1 kHz
+        direction = target - pos
+        norm = float(np.linalg.norm(direction))
+        u_ref = direction / norm * push if norm > 1e-9 else np.zeros(2)
+        result = f.solve(pos, vel, u_ref)
+        assert result.status in (FilterStatus.OPTIMAL, FilterStatus.UNCONSTRAINED, FilterStatus.RELAXED)
+        u = result.u
+        assert np.all(np.isfinite(u))
+        held_back = max(held_back, float(np.linalg.norm(u - u_ref)))
+        pos = pos + vel * DT + 0.5 * u * DT * DT
+        vel = vel + u * DT
+        worst = min(worst, float(f.barrier_values(pos).min()))
+    assert worst >= -1e-6, (which, worst)
+    # the push really met something: the filter held the command back
+    assert held_back > 0.5 * push
+    # and the physical disk never touched anything
+    assert m.clearance(pos) >= m.vehicle_radius_m - 0.085 * m.vehicle_radius_m
+
+
+def test_the_same_push_without_the_filter_does_hit_the_wall() -> None:
+    """Control for the property above: it can fail."""
+    f = FILTERS[("hallway", 2.0)]
+    pos, vel = np.array([1.0, 1.0]), np.zeros(2)
+    u_ref = np.array([0.0, -20.0])  # west, into the outer wall
+    for _ in range(1000):
+        pos = pos + vel * DT + 0.5 * u_ref * DT * DT
+        vel = vel + u_ref * DT
+    assert f.barrier_values(pos).min() < -1.0
+
+
+def test_filtered_push_stops_short_of_the_wall_and_hovers_close() -> None:
+    f = FILTERS[("hallway", 2.0)]
+    pos, vel = np.array([1.0, 1.0]), np.zeros(2)
+    u_ref = np.array([0.0, -20.0])
+    for _ in range(4000):
+        u = f.solve(pos, vel, u_ref).u
+        pos = pos + vel * DT + 0.5 * u * DT * DT
+        vel = vel + u * DT
+    west_wall = f.barrier_values(pos)[2]  # boundary.east_min
+    assert 0.0 <= west_wall < 0.05  # came within 5 cm of contact, never past it
+    assert abs(vel[1]) < 0.05
