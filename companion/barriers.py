@@ -48,6 +48,7 @@ __all__ = [
     "KIND_RECTANGLE",
     "KIND_WALL",
     "LOG_T_CAP",
+    "add_violated_rows",
     "assemble_rows",
     "circle_barrier",
     "evaluate_barrier",
@@ -178,13 +179,14 @@ def assemble_rows(
     data: np.ndarray,
     candidates: np.ndarray,
 ) -> tuple[int, float, np.ndarray, np.ndarray]:
-    """Evaluate the candidate barriers and build the CBF rows that can bind.
+    """Evaluate the candidate barriers and build the CBF rows that can bind (numba).
 
     ``settings`` = (p, cull_accel, r_e, a_bind_override or 0). Returns
     ``(code, a_bind, rows, barriers)``:
 
-    - ``code``: 0 if position, velocity or u_ref is not finite (nothing else is valid),
-      1 if u_ref satisfies every row (then it is the QP's solution), 2 otherwise;
+    - ``code``: -1 if position, velocity or u_ref is not finite (nothing else is valid),
+      otherwise the number of rows u_ref violates (0: u_ref is the QP's solution); those
+      rows come first in ``rows``;
     - ``a_bind`` = max(cull_accel, |u_ref|, override): rows with h <= -a_bind cannot
       bind for any |u| <= a_bind, cannot change the solution, and are left out;
     - ``rows`` (4, m): g_hat_x, g_hat_y, h, id of each normalised row g_hat.u >= h
@@ -202,14 +204,15 @@ def assemble_rows(
         math.isfinite(px) and math.isfinite(py) and math.isfinite(vx)
         and math.isfinite(vy) and math.isfinite(ux) and math.isfinite(uy)
     ):  # fmt: skip
-        return 0, 0.0, np.empty((4, 0)), np.empty((0, 2))
+        return -1, 0.0, np.empty((4, 0)), np.empty((0, 2))
     p = settings[0]
     r_e = settings[2]
     a_bind = max(settings[1], math.hypot(ux, uy), settings[3])
     tmp = np.empty((4, n))
+    violated = np.zeros(n, dtype=np.bool_)
     barriers = np.empty((n, 2))
     rows = 0
-    ref_ok = True
+    n_violated = 0
     for k in range(n):
         i = candidates[k]
         b, gx, gy, hxx, hxy, hyy = evaluate_barrier(kinds[i], px, py, data[i], r_e)
@@ -225,13 +228,33 @@ def assemble_rows(
             tmp[1, rows] = gy / gn
             tmp[2, rows] = rhs
             tmp[3, rows] = i
-            rows += 1
             if gx * ux + gy * uy < rhs * gn:
-                ref_ok = False
+                violated[rows] = True
+                n_violated += 1
+            rows += 1
     out = np.empty((4, rows))
+    front = 0
+    back = n_violated
     for j in range(rows):
-        out[0, j] = tmp[0, j]
-        out[1, j] = tmp[1, j]
-        out[2, j] = tmp[2, j]
-        out[3, j] = tmp[3, j]
-    return (1 if ref_ok else 2), a_bind, out, barriers
+        col = front if violated[j] else back
+        out[0, col] = tmp[0, j]
+        out[1, col] = tmp[1, j]
+        out[2, col] = tmp[2, j]
+        out[3, col] = tmp[3, j]
+        if violated[j]:
+            front += 1
+        else:
+            back += 1
+    return n_violated, a_bind, out, barriers
+
+
+@njit(cache=True)
+def add_violated_rows(rows: np.ndarray, x0: float, x1: float, in_set: np.ndarray, tol: float) -> int:
+    """Mark in ``in_set`` every row of ``rows`` (4, m) that u = (x0, x1) violates by more
+    than ``tol`` (m/s^2) and is not yet in the set; return how many were added."""
+    added = 0
+    for j in range(rows.shape[1]):
+        if not in_set[j] and rows[0, j] * x0 + rows[1, j] * x1 - rows[2, j] < -tol:
+            in_set[j] = True
+            added += 1
+    return added

@@ -30,13 +30,13 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
 
-from companion.barriers import KIND_CIRCLE, KIND_RECTANGLE, KIND_WALL, assemble_rows
+from companion.barriers import KIND_CIRCLE, KIND_RECTANGLE, KIND_WALL, add_violated_rows, assemble_rows
 from companion.maps import Map
 from companion.params import CBFParams, CoreParams
 from companion.qp.piqp_adapter import PiqpDense
 from companion.qp.problem import Problem
+from companion.spatial import ObstacleGrid
 
 __all__ = ["BarrierSet", "CBFFilter", "FilterResult", "FilterStatus"]
 
@@ -45,6 +45,8 @@ _EXHAUSTIVE_BELOW = 64
 #: Row residual (m/s^2) below which a constraint counts as active.
 _ACTIVE_TOL = 1e-6
 _REACH_MARGIN_M = 0.5
+#: Up to this many rows the QP is solved whole; above it, over a working set of rows.
+_DIRECT_ROWS = 8
 
 
 class FilterStatus(enum.Enum):
@@ -167,24 +169,20 @@ class BarrierSet:
                 exponent[k] = 2.0 * max(a1, a2) / r_e
             else:
                 bound[k] = self.data[i, 2] + r_e
-        self._bound_max = float(bound.max(initial=0.0))
-        self._exponent_max = float(exponent.max(initial=1.0))
-        self._tree = cKDTree(centers) if len(centers) >= _EXHAUSTIVE_BELOW else None
         #: True when every barrier is evaluated every step (small maps).
-        self.exhaustive = self._tree is None
+        self.exhaustive = len(centers) < _EXHAUSTIVE_BELOW
+        self._grid = None if self.exhaustive else ObstacleGrid(self.obstacle_ids, centers, bound, exponent)
 
     def __len__(self) -> int:
         return len(self.kinds)
 
     def candidates(self, px: float, py: float, reach: float) -> np.ndarray:
-        """Ids that may bind: all walls plus obstacles whose centre is within the reach."""
-        if self._tree is None:
+        """Ids that may bind: all walls plus each obstacle whose centre is within
+        ``bound + n * reach + 0.5 m`` (n: its super-ellipse exponent, 1 for pillars)."""
+        if self._grid is None:
             return self.all_ids
-        radius = self._bound_max + self._exponent_max * reach + _REACH_MARGIN_M
-        near = self._tree.query_ball_point((px, py), radius, return_sorted=False)
-        if not near:
-            return self.wall_ids
-        return np.concatenate((self.wall_ids, self.obstacle_ids[np.asarray(near, dtype=np.int64)]))
+        near = self._grid.query(px, py, reach, _REACH_MARGIN_M)
+        return np.concatenate((self.wall_ids, near)) if near.size else self.wall_ids
 
 
 class CBFFilter:
@@ -263,7 +261,7 @@ class CBFFilter:
             ids = self.barriers.all_ids
             settings[3] = math.inf
         code, _, rows, _ = assemble_rows(position, velocity, u_ref, settings, self._kinds, self._data, ids)
-        if code == 0:
+        if code < 0:
             raise ValueError("position, velocity and u_ref must be finite")
         problem = Problem(self._eye, -u_ref[:2], rows[:2].T.copy(), rows[2].copy(), self._lb, self._ub)
         return problem, rows[3].astype(np.int64)
@@ -290,30 +288,56 @@ class CBFFilter:
         settings = self._settings
         settings[3] = 0.0
         ids = self.barriers.all_ids if self._exhaustive else self._candidates(position, velocity, u_ref, 0.0)
-        code, a_bind, rows, table = assemble_rows(position, velocity, u_ref, settings, self._kinds, self._data, ids)
-        if code == 1 and self._lb is None:
+        violated, a_bind, rows, table = assemble_rows(
+            position, velocity, u_ref, settings, self._kinds, self._data, ids
+        )
+        if violated == 0 and self._lb is None:
             # u_ref satisfies every row: it is the QP's solution, no solve needed.
             result = FilterResult(u_ref[:2], u_ref[:2], FilterStatus.UNCONSTRAINED, rows, table)
-        elif code == 0:
+        elif violated < 0:
             return self._fallback(velocity, u_ref, t0, "non-finite position, velocity or u_ref")
         else:
-            ref = u_ref[:2]
-            m = rows.shape[1]
-            qp = self._qp.get(m)
-            if self._lb is None and qp is not None:
-                found, x = qp.solve_rows(-ref, rows[:2].T, rows[2])
-                if found and math.isfinite(x[0]) and math.isfinite(x[1]):
-                    result = FilterResult(x, ref, FilterStatus.OPTIMAL, rows, table)
-                else:
-                    result = self._solve_rows(ref, rows, table, velocity)
-            else:
-                result = self._solve_rows(ref, rows, table, velocity)
+            result = self._solve_working_set(u_ref[:2], rows, violated, table, velocity)
             u = result.u
             norm_u = math.hypot(u[0], u[1])
             if norm_u > a_bind and result.status is not FilterStatus.FALLBACK:
                 result = self._solve_widened(position, velocity, u_ref, norm_u)
         result.solve_time_s = time.perf_counter() - t0
         return result
+
+    def _solve_working_set(
+        self, ref: np.ndarray, rows: np.ndarray, violated: int, table: np.ndarray, velocity: np.ndarray
+    ) -> FilterResult:
+        """Solve over the rows u_ref violates, add any row the answer violates, repeat.
+
+        Exact: the final u satisfies every row and is optimal for a subset of them, hence
+        for all. Usually one piqp solve of one or two rows.
+        """
+        m = rows.shape[1]
+        if self._lb is None and m <= _DIRECT_ROWS:
+            qp = self._qp.get(m)
+            if qp is not None:  # the common case, inlined: one solve over all rows
+                found, x = qp.solve_rows(-ref, rows[:2].T, rows[2])
+                if found and math.isfinite(x[0]) and math.isfinite(x[1]):
+                    return FilterResult(x, ref, FilterStatus.OPTIMAL, rows, table)
+            return self._solve_rows(ref, rows, table, velocity)
+        if self._lb is not None or violated >= m:
+            return self._solve_rows(ref, rows, table, velocity)
+        in_set = np.zeros(m, dtype=np.bool_)
+        in_set[:violated] = True
+        subset = rows[:, :violated]
+        for _ in range(m):
+            k = subset.shape[1]
+            qp = self._qp.get(k)
+            if qp is None:
+                qp = self._qp[k] = PiqpDense(self._eye, k)
+            found, x = qp.solve_rows(-ref, subset[:2].T, subset[2])
+            if not (found and math.isfinite(x[0]) and math.isfinite(x[1])):
+                return self._solve_rows(ref, rows, table, velocity)
+            if add_violated_rows(rows, x[0], x[1], in_set, 1e-9) == 0:
+                return FilterResult(x, ref, FilterStatus.OPTIMAL, rows, table)
+            subset = rows[:, in_set]
+        return self._solve_rows(ref, rows, table, velocity)
 
     def _solve_widened(
         self, position: np.ndarray, velocity: np.ndarray, u_ref: np.ndarray, norm_u: float
@@ -324,12 +348,13 @@ class CBFFilter:
             a_min = 2.0 * norm_u
             settings[3] = a_min
             ids = self._candidates(position, velocity, u_ref, a_min)
-            code, a_bind, rows, table = assemble_rows(
+            violated, a_bind, rows, table = assemble_rows(
                 position, velocity, u_ref, settings, self._kinds, self._data, ids
             )
-            if code == 1 and self._within_bounds(u_ref):
-                return FilterResult(u_ref[:2], u_ref[:2], FilterStatus.UNCONSTRAINED, rows, table)
-            result = self._solve_rows(u_ref[:2], rows, table, velocity)
+            if violated == 0 and self._within_bounds(u_ref):
+                result = FilterResult(u_ref[:2], u_ref[:2], FilterStatus.UNCONSTRAINED, rows, table)
+                break
+            result = self._solve_working_set(u_ref[:2], rows, violated, table, velocity)
             norm_u = math.hypot(result.u[0], result.u[1])
             if norm_u <= a_bind or result.status is FilterStatus.FALLBACK:
                 break

@@ -44,10 +44,11 @@ class Condition(enum.Enum):
     CBF = "CBF"
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)
 class Force:
     """A force on the hand: ``vector`` (N, world frame), ``saturated`` if clipped, the
-    unclipped magnitude ``raw_norm`` (N), and for PRF the ``risk`` (0..1) and obstacle."""
+    unclipped magnitude ``raw_norm`` (N), and for PRF the ``risk`` (0..1) and obstacle.
+    Treat as read-only."""
 
     vector: np.ndarray
     saturated: bool = False
@@ -70,11 +71,18 @@ def saturate(vector: np.ndarray, max_norm: float) -> tuple[np.ndarray, bool, flo
 
 
 def cbf_force(u_safe: np.ndarray, u_ref: np.ndarray, params: ForceParams) -> Force:
-    """F = K_f (u_safe - u_ref), saturated to ``params.max_force_n`` (N)."""
-    fx = params.k_f * (float(u_safe[0]) - float(u_ref[0]))
-    fy = params.k_f * (float(u_safe[1]) - float(u_ref[1]))
-    vector, clipped, raw = saturate(np.array((fx, fy)), params.max_force_n)
-    return Force(vector, clipped, raw, 0.0, "cbf")
+    """F = K_f (u_safe - u_ref), saturated to ``params.max_force_n`` (N). Runs every servo tick."""
+    k = params.k_f
+    fx = k * (u_safe[0] - u_ref[0])
+    fy = k * (u_safe[1] - u_ref[1])
+    raw = math.hypot(fx, fy)
+    limit = params.max_force_n
+    if raw <= limit:
+        return Force(np.array((fx, fy)), False, raw, 0.0, "cbf")
+    if not math.isfinite(raw):
+        return Force(np.zeros(2), True, raw, 0.0, "cbf: non-finite")
+    scale = limit / raw
+    return Force(np.array((fx * scale, fy * scale)), True, raw, 0.0, "cbf")
 
 
 def no_force() -> Force:

@@ -63,17 +63,18 @@ class CBFParams:
 class ForceParams:
     """Force laws (newtons, world frame until rotated into the device).
 
-    - ``k_f`` (N per m/s^2): CBF gain in F = K_f (u_safe - u_ref). With the 0.1 s horizon
-      and 2 cm per m/s, a correction of du m/s^2 is a stylus offset of 0.02*0.1*du m, so
-      K_f = 0.3 renders it as a 150 N/m spring: firm on a Touch, well below its stable
-      stiffness, and 3.3 N (the maximum) at an 11 m/s^2 correction.
+    - ``k_f`` (N per m/s^2): CBF gain in F = K_f (u_safe - u_ref). With the 0.5 s horizon
+      and 2 cm per m/s, a correction of du m/s^2 is a velocity-command error of 0.5 du
+      m/s, i.e. a stylus offset of 0.01 du m; K_f = 1.5 renders that as a 150 N/m spring
+      (firm on a Touch, well below its stable stiffness), reaching the 3.3 N maximum at a
+      2.2 m/s^2 correction.
     - ``max_force_n`` (N): saturation, the 3D Systems Touch's 3.3 N.
     - ``prf_d0_m`` (m): PRF boundary width d0 (paper: 0.5 m).
     - ``prf_max_decel`` (m/s^2): deceleration that sizes the PRF critical region.
     - ``prf_k`` (N) or None: K_PRF; None maps risk 1 to ``max_force_n`` (the paper).
     """
 
-    k_f: float = 0.3
+    k_f: float = 1.5
     max_force_n: float = 3.3
     prf_d0_m: float = 0.5
     prf_max_decel: float = 3.0
@@ -105,16 +106,17 @@ class TeleopParams:
     - ``horizon_s`` (s): the dt of u_ref = (v_c - v)/dt. The paper calls it "the rate of
       the control loop"; at a 1 kHz servo rate that literal reading makes u_ref a
       1000x-amplified velocity error (1 m/s -> 1000 m/s^2), so K_f and the QP would scale
-      with the loop rate and device noise. An explicit horizon of 0.1 s, about a
-      quadrotor's velocity-loop time constant, makes u_ref the acceleration the vehicle
-      would actually apply, independent of the servo rate.
+      with the loop rate and amplify device noise. An explicit horizon of 0.5 s, about
+      the time a PX4-class velocity loop takes to follow a step (MPC_ACC_HOR 3-5 m/s^2),
+      makes u_ref the acceleration the vehicle would really apply (a full-stick 3 m/s
+      step from hover: 6 m/s^2), independent of the servo rate.
     """
 
     dead_zone_m: float = 0.01
     gain_m_per_mps: float = 0.02
     max_speed: float = 3.0
     yaw_rate: float = 0.038
-    horizon_s: float = 0.1
+    horizon_s: float = 0.5
 
     def __post_init__(self) -> None:
         _check("teleop", "dead_zone_m", self.dead_zone_m, allow_zero=True)

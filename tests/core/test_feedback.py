@@ -51,7 +51,7 @@ def test_cbf_force_grows_with_the_violation_and_saturates(hallway) -> None:
     assert norms[1] > norms[0] > 0.0
     assert norms[-1] == pytest.approx(PARAMS.max_force_n)
     big = cbf_force(np.array([0.0, 0.0]), np.array([300.0, 400.0]), PARAMS)
-    assert big.saturated and big.raw_norm == pytest.approx(0.3 * 500.0)
+    assert big.saturated and big.raw_norm == pytest.approx(PARAMS.k_f * 500.0)
     assert big.vector == pytest.approx(-3.3 * np.array([0.6, 0.8]))  # direction kept
 
 

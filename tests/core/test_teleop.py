@@ -73,7 +73,7 @@ def test_yaw_buttons() -> None:
 def test_reference_acceleration_and_safe_velocity_invert_each_other() -> None:
     v_c, v = np.array([1.0, 0.5]), np.array([0.2, 0.7])
     u_ref = reference_acceleration(v_c, v, P)
-    assert u_ref == pytest.approx((v_c - v) / 0.1)
+    assert u_ref == pytest.approx((v_c - v) / P.horizon_s)
     assert safe_velocity(v, u_ref, P) == pytest.approx(v_c)
 
 

@@ -1,0 +1,197 @@
+"""Benchmark of the CBF safety filter (issue: the safety core).
+
+Prints, side by side from one run on the paper hallway over N random states:
+  * the full filter step (cull + barrier evaluation + QP + CBF force),
+  * piqp's bare update+solve of the same QP (the floor for this design),
+  * the same step solved by Gurobi (the paper's solver; a persistent model per row
+    count, as a service would keep it) and by Clarabel (a second open solver),
+and the full step against map size (10, 100, 1k, 10k obstacles), with the ratios the
+targets are stated in. Times are per call, microseconds, perf_counter_ns.
+
+    python benchmarks/bench_filter.py [--states 100000] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+
+import numpy as np
+
+from companion.cbf import CBFFilter, FilterStatus
+from companion.feedback import cbf_force
+from companion.maps import Map, load_map, scatter_map
+from companion.params import CoreParams
+
+
+def random_states(m: Map, count: int, seed: int, core: CoreParams) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Free positions, |v| <= 2 m/s, u_ref = (v_c - v)/horizon with |v_c| <= max_speed."""
+    rng = np.random.default_rng(seed)
+    assert m.boundary is not None
+    lo = np.array([m.boundary.north_min, m.boundary.east_min])
+    hi = np.array([m.boundary.north_max, m.boundary.east_max])
+    if m.obstacle_count > 1000:  # stay near the middle of huge maps
+        mid = (lo + hi) / 2
+        lo, hi = mid - 60.0, mid + 60.0
+    states = []
+    tp = core.teleop
+    while len(states) < count:
+        pos = rng.uniform(lo, hi)
+        if m.clearance(pos) < m.vehicle_radius_m + 0.02:
+            continue
+        vel = rng.uniform(-1, 1, 2)
+        vel *= rng.uniform(0, 2.0) / max(np.linalg.norm(vel), 1e-9)
+        v_c = rng.uniform(-1, 1, 2)
+        v_c *= rng.uniform(0, tp.max_speed) / max(np.linalg.norm(v_c), 1e-9)
+        states.append((pos, vel, (v_c - vel) / tp.horizon_s))
+    return states
+
+
+def pct(values: list[float] | np.ndarray) -> tuple[float, float]:
+    arr = np.asarray(values, dtype=float) / 1e3
+    return float(np.percentile(arr, 50)), float(np.percentile(arr, 99))
+
+
+def time_full_step(f: CBFFilter, states: list, core: CoreParams) -> tuple[list[int], list[bool]]:
+    times, needed_qp = [], []
+    fp = core.force
+    for pos, vel, u_ref in states:
+        t0 = time.perf_counter_ns()
+        result = f.solve(pos, vel, u_ref)
+        cbf_force(result.u, result.u_ref, fp)
+        times.append(time.perf_counter_ns() - t0)
+        needed_qp.append(result.status is not FilterStatus.UNCONSTRAINED)
+    return times, needed_qp
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--states", type=int, default=100_000)
+    parser.add_argument("--quick", action="store_true", help="10k states, smaller scale maps (smoke run)")
+    args = parser.parse_args(argv)
+    n = 10_000 if args.quick else args.states
+    core = CoreParams()
+    hallway = load_map("paper_hallway")
+    f = CBFFilter(hallway, core)
+    states = random_states(hallway, n, seed=1, core=core)
+    time_full_step(f, states[:2000], core)  # warm up: numba, one piqp instance per row count
+
+    full, needed = time_full_step(f, states, core)
+    qp_states = [s for s, nd in zip(states, needed, strict=True) if nd]
+    full_qp = [t for t, nd in zip(full, needed, strict=True) if nd]
+
+    # The same QPs, prepared in advance: bare piqp update+solve, Gurobi, Clarabel.
+    import piqp
+
+    problems = []
+    for pos, vel, u_ref in qp_states:
+        prob, _ = f.problem(pos, vel, u_ref)
+        problems.append((np.asfortranarray(prob.G), prob.h.copy(), prob.q.copy(), prob))
+    bare_solvers: dict[int, object] = {}
+    bare = []
+    for G, h, q, _ in problems:
+        solver = bare_solvers.get(G.shape[0])
+        if solver is None:
+            solver = piqp.DenseSolver()
+            s = solver.settings
+            s.compute_timings = False
+            s.check_duality_gap = True
+            s.eps_duality_gap_abs = 1e-12
+            s.eps_duality_gap_rel = 1e-12
+            solver.setup(np.asfortranarray(np.eye(2)), q, None, None, G, h, np.full(G.shape[0], np.inf), None, None)
+            bare_solvers[G.shape[0]] = solver
+    for G, h, q, _ in problems:
+        solver = bare_solvers[G.shape[0]]
+        t0 = time.perf_counter_ns()
+        solver.update(c=q, G=G, h_l=h)  # type: ignore[attr-defined]
+        solver.solve()  # type: ignore[attr-defined]
+        _ = solver.result.x  # type: ignore[attr-defined]
+        bare.append(time.perf_counter_ns() - t0)
+
+    # Where the time goes in the full step (same states).
+    from companion.barriers import assemble_rows
+
+    kernel = []
+    settings = f._settings
+    for pos, vel, u_ref in qp_states:
+        t0 = time.perf_counter_ns()
+        assemble_rows(pos, vel, u_ref, settings, f._kinds, f._data, f.barriers.all_ids)
+        kernel.append(time.perf_counter_ns() - t0)
+    force_t = []
+    for pos, vel, u_ref in qp_states[:20000]:
+        t0 = time.perf_counter_ns()
+        cbf_force(u_ref, vel, core.force)
+        force_t.append(time.perf_counter_ns() - t0)
+
+    gurobi_line = "gurobi: not installed (pip install '.[bench]')"
+    gurobi_p50 = math.nan
+    try:
+        from companion.qp.gurobi_adapter import GurobiPersistent
+
+        models: dict[int, GurobiPersistent] = {}
+        g_times = []
+        count = len(problems) if not args.quick else min(len(problems), 3000)
+        for G, h, q, prob in problems[:count]:
+            model = models.get(G.shape[0])
+            if model is None:
+                model = models[G.shape[0]] = GurobiPersistent(2, G.shape[0], np.eye(2))
+            t0 = time.perf_counter_ns()
+            model.solve(q, prob.G, prob.h)
+            # plus the non-QP work of the step, which does not depend on the solver
+            g_times.append(time.perf_counter_ns() - t0)
+        g50, g99 = pct(g_times)
+        k50 = pct(kernel)[0]
+        gurobi_p50 = g50 + k50
+        gurobi_line = f"gurobi step (kernel + persistent Gurobi QP) p50 {g50 + k50:8.1f}  QP alone p50 {g50:8.1f} p99 {g99:8.1f}  ({count} QPs)"
+    except Exception as exc:  # licence or import problems are reported, not fatal
+        gurobi_line = f"gurobi: unavailable ({type(exc).__name__}: {exc})"
+
+    from companion.qp import solve_problem
+
+    c_times = []
+    for _, _, _, prob in problems[: min(len(problems), 5000)]:
+        t0 = time.perf_counter_ns()
+        solve_problem(prob, "clarabel")
+        c_times.append(time.perf_counter_ns() - t0)
+
+    f50, f99 = pct(full)
+    fq50, fq99 = pct(full_qp)
+    b50, b99 = pct(bare)
+    print(f"CBF filter benchmark: paper_hallway, {n} random states ({len(qp_states)} needed the QP), us per call")
+    print(f"  full step, all states        p50 {f50:8.1f}  p99 {f99:8.1f}")
+    print(f"  full step, states with a QP  p50 {fq50:8.1f}  p99 {fq99:8.1f}")
+    print(f"  bare piqp update+solve       p50 {b50:8.1f}  p99 {b99:8.1f}")
+    print(f"    of which: barrier kernel p50 {pct(kernel)[0]:.1f}, force law p50 {pct(force_t)[0]:.1f}")
+    print(f"  {gurobi_line}")
+    c50, c99 = pct(c_times)
+    print(f"  clarabel one-shot QP         p50 {c50:8.1f}  p99 {c99:8.1f}  ({len(c_times)} QPs)")
+    print("ratios (target):")
+    print(f"  full/bare piqp p50 (QP states) {fq50 / b50:6.2f}   (<= 1.5)")
+    print(f"  full/bare piqp p50 (all)       {f50 / b50:6.2f}")
+    if math.isfinite(gurobi_p50):
+        print(f"  gurobi step / full step p50    {gurobi_p50 / fq50:6.2f}   (>= 8)")
+
+    sizes = (10, 100, 1000, 10000) if not args.quick else (10, 100, 1000)
+    per_size = max(5000, n // 10)
+    print(f"full step against map size ({per_size} states each):")
+    paper_p99 = fq99
+    size_rows = []
+    for count in sizes:
+        m = scatter_map(count, seed=2)
+        fm = CBFFilter(m, core)
+        st = random_states(m, per_size, seed=3, core=core)
+        time_full_step(fm, st[:500], core)
+        t, nd = time_full_step(fm, st, core)
+        evaluated = np.median([len(fm.solve(*s).barriers) for s in st[:500]])
+        s50, s99 = pct(t)
+        size_rows.append((count, s50, s99))
+        print(f"  {count:6d} obstacles  p50 {s50:8.1f}  p99 {s99:8.1f}  median barriers evaluated {evaluated:.0f}")
+    p99_10k = size_rows[-1][2]
+    print(f"  p99 at {size_rows[-1][0]} / paper map p99 (QP states) {p99_10k / paper_p99:6.2f}   (<= 2)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

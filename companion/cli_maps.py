@@ -1,0 +1,130 @@
+"""``haptic-cbf maps list|check|show``: inspect and validate maps."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from companion.maps import Map, available_maps, load_map
+
+
+def register(subparsers: Any) -> None:
+    parser = subparsers.add_parser("maps", help="list, validate or draw maps")
+    sub = parser.add_subparsers(dest="maps_command", required=True, metavar="ACTION")
+    p_list = sub.add_parser("list", help="names of the shipped maps")
+    p_list.set_defaults(func=_list)
+    p_check = sub.add_parser("check", help="validate a map file or shipped name")
+    p_check.add_argument("map", nargs="+", help="file path or shipped map name")
+    p_check.set_defaults(func=_check)
+    p_show = sub.add_parser("show", help="draw a map, its barrier zero sets, start and targets")
+    p_show.add_argument("map", help="file path or shipped map name")
+    p_show.add_argument("--out", required=True, type=Path, help="output image (PNG, SVG or PDF)")
+    p_show.set_defaults(func=_show)
+
+
+def _list(args: argparse.Namespace) -> int:
+    for name in available_maps():
+        m = load_map(name)
+        print(f"{name:16s} {m.obstacle_count:6d} obstacles  {len(m.targets)} targets  {m.description}")
+    return 0
+
+
+def _check(args: argparse.Namespace) -> int:
+    for item in args.map:
+        m = load_map(item)
+        print(
+            f"{m.source}: ok ({len(m.all_walls())} walls, {len(m.rectangles)} boxes, {len(m.circles)} pillars, "
+            f"{len(m.targets)} targets, vehicle radius {m.vehicle_radius_m:g} m, altitude {m.altitude_m:g} m)"
+        )
+    return 0
+
+
+def _show(args: argparse.Namespace) -> int:
+    m = load_map(args.map)
+    draw_map(m, args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def draw_map(m: Map, out: Path) -> None:
+    """Overhead view, north up and east right: obstacles, barrier zero sets, start, targets."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Circle as CirclePatch
+    from matplotlib.patches import Polygon
+
+    from companion.barriers import rectangle_barrier
+
+    fig, ax = plt.subplots(figsize=(8, 8))
+    r = m.vehicle_radius_m
+    if m.boundary is not None:
+        b = m.boundary
+        ax.add_patch(
+            Polygon(
+                [(b.east_min, b.north_min), (b.east_max, b.north_min),
+                 (b.east_max, b.north_max), (b.east_min, b.north_max)],
+                closed=True, fill=False, edgecolor="black", linewidth=2,
+            )
+        )  # fmt: skip
+        ax.add_patch(
+            Polygon(
+                [(b.east_min + r, b.north_min + r), (b.east_max - r, b.north_min + r),
+                 (b.east_max - r, b.north_max - r), (b.east_min + r, b.north_max - r)],
+                closed=True, fill=False, edgecolor="tab:red", linestyle="--", linewidth=1,
+            )
+        )  # fmt: skip
+    many = m.obstacle_count > 500
+    for rect in m.rectangles:
+        c, s = math.cos(rect.yaw), math.sin(rect.yaw)
+        hl, hw = rect.size[0] / 2, rect.size[1] / 2
+        corners = [(hl, hw), (hl, -hw), (-hl, -hw), (-hl, hw)]
+        pts = [(rect.center[1] + s * x + c * y, rect.center[0] + c * x - s * y) for x, y in corners]
+        ax.add_patch(Polygon(pts, closed=True, facecolor="0.6", edgecolor="black", linewidth=0.5))
+        if not many:
+            # zero level set of the super-ellipse barrier, traced along rays in the box frame
+            a1, a2 = hl + r, hw + r
+            outline = []
+            for theta in np.linspace(0, 2 * math.pi, 240):
+                d = (math.cos(theta), math.sin(theta))
+                lo, hi = 0.0, 2.0 * math.hypot(a1, a2)
+                for _ in range(40):
+                    mid = 0.5 * (lo + hi)
+                    if rectangle_barrier(mid * d[0], mid * d[1], 0.0, 0.0, 1.0, 0.0, hl, hw, r)[0] < 0:
+                        lo = mid
+                    else:
+                        hi = mid
+                x, y = hi * d[0], hi * d[1]
+                outline.append((rect.center[1] + s * x + c * y, rect.center[0] + c * x - s * y))
+            ax.add_patch(Polygon(outline, closed=True, fill=False, edgecolor="tab:red", linestyle="--", linewidth=1))
+    for circle in m.circles:
+        east, north = circle.center[1], circle.center[0]
+        ax.add_patch(CirclePatch((east, north), circle.radius, facecolor="0.6", edgecolor="black", linewidth=0.5))
+        if not many:
+            grown = CirclePatch((east, north), circle.radius + r, fill=False, edgecolor="tab:red", linestyle="--")
+            ax.add_patch(grown)
+    for i, target in enumerate(m.targets):
+        ax.add_patch(CirclePatch((target.position[1], target.position[0]), target.radius, color="tab:green", alpha=0.6))
+        ax.annotate(str(i + 1), (target.position[1], target.position[0]), ha="center", va="center", fontsize=10)
+    st = m.start
+    ax.add_patch(CirclePatch((st.east, st.north), r, color="tab:blue", alpha=0.7))
+    ax.arrow(st.east, st.north, 0.6 * math.sin(st.yaw), 0.6 * math.cos(st.yaw), width=0.05, color="tab:blue")
+    if m.boundary is not None:
+        b = m.boundary
+        pad = 0.5
+        ax.set_xlim(b.east_min - pad, b.east_max + pad)
+        ax.set_ylim(b.north_min - pad, b.north_max + pad)
+    else:
+        ax.autoscale_view()
+    ax.set_aspect("equal")
+    ax.set_xlabel("east (m)")
+    ax.set_ylabel("north (m)")
+    ax.set_title(f"{m.name}: obstacles (grey), barrier zero sets (red dashed), start (blue), targets (green)")
+    ax.title.set_fontsize(9)
+    fig.savefig(out, dpi=120, bbox_inches="tight")
+    plt.close(fig)
