@@ -40,7 +40,7 @@ def test_cbf_force_grows_with_the_violation_and_saturates(hallway) -> None:
     f = CBFFilter(hallway)
     pos, vel = np.array([5.0, 0.5]), np.array([0.0, -0.3])  # near the west wall, drifting at it
     norms = []
-    for push in (2.0, 4.0, 6.0, 8.0, 10.0, 40.0, 200.0):
+    for push in (0.2, 0.5, 1.0, 1.5, 3.0, 10.0, 100.0):
         result = f.solve(pos, vel, np.array([0.0, -push]))
         force = cbf_force(result.u, result.u_ref, PARAMS)
         norms.append(float(np.linalg.norm(force.vector)))
@@ -48,7 +48,9 @@ def test_cbf_force_grows_with_the_violation_and_saturates(hallway) -> None:
         if not force.saturated:
             assert force.vector == pytest.approx(PARAMS.k_f * (result.u - result.u_ref))
     assert all(b >= a for a, b in zip(norms, norms[1:], strict=False))
-    assert norms[1] > norms[0] > 0.0
+    assert norms[3] > norms[2] > norms[1] > norms[0] > 0.0
+    # hand-computed: the row is u_y >= 2p*0.3 - p^2*0.25 = 0.2, so F = K_f (push + 0.2)
+    assert norms[0] == pytest.approx(PARAMS.k_f * 0.4)
     assert norms[-1] == pytest.approx(PARAMS.max_force_n)
     big = cbf_force(np.array([0.0, 0.0]), np.array([300.0, 400.0]), PARAMS)
     assert big.saturated and big.raw_norm == pytest.approx(PARAMS.k_f * 500.0)
