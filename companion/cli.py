@@ -15,7 +15,10 @@ from companion.errors import HapticCbfError
 
 SUBCOMMAND_MODULES = (
     "companion.cli_maps",
+    "companion.service.cli",
+    "companion.telemetry.cli",
     "sim.cli",
+    "sim.study_cli",
 )
 
 

@@ -1,0 +1,173 @@
+"""One servo tick of haptic teleoperation, as a pure function of its inputs.
+
+The service's 1 kHz loop and the simulated user study both call
+:meth:`TeleopController.step`; neither adds control logic of its own, so the study
+measures exactly what the service flies.
+
+    stylus (device frame) --rate control--> v_c --(v_c - v)/horizon--> u_ref
+    u_ref --CBF-QP--> u_safe;  force law (N | PRF | CBF) --> F (world) --> device frame
+    setpoint: v_c (mode ``feedback``, the paper) or v + u_safe*horizon (``filter``, ``both``)
+
+:class:`Engagement` is the operator interlock: motion commands flow only after the
+stylus has been in the dead-zone, and again only after it has returned there following
+any fault.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.cbf import CBFFilter, FilterResult, FilterStatus
+from companion.feedback import Condition, Force, PRFField, cbf_force, no_force
+from companion.geometry import MapGeometry
+from companion.maps import Map
+from companion.params import CoreParams
+from companion.teleop import (
+    reference_acceleration,
+    safe_velocity,
+    stylus_to_velocity,
+    world_force_to_device,
+    yaw_rate_command,
+)
+
+__all__ = [
+    "CommandMode",
+    "ControlOutput",
+    "Engagement",
+    "EngagementState",
+    "TeleopController",
+    "VehicleSample",
+]
+
+
+class CommandMode(enum.Enum):
+    """What goes to the vehicle."""
+
+    FEEDBACK = "feedback"  #: the operator's command unchanged; only the force guides (paper)
+    FILTER = "filter"  #: the CBF-safe command v + u_safe*horizon, no force (Xu & Sreenath 2018)
+    BOTH = "both"  #: the safe command and the force
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleSample:
+    """Vehicle state in the map frame: position (m, NED x, y[, z]), velocity (m/s), yaw (rad)."""
+
+    position: np.ndarray
+    velocity: np.ndarray
+    yaw: float
+
+
+@dataclass(slots=True)
+class ControlOutput:
+    """Everything one tick decided (NED m/s, m/s^2, N; device-frame force in N)."""
+
+    velocity_setpoint: np.ndarray  #: the horizontal velocity to send (m/s)
+    yaw_rate: float  #: rad/s, NED
+    force_device: np.ndarray  #: (3,) N, device frame (x right, y up, z to operator)
+    force: Force  #: world-frame force and what produced it
+    v_command: np.ndarray  #: the operator's velocity command (m/s)
+    u_ref: np.ndarray  #: m/s^2
+    u_safe: np.ndarray  #: m/s^2
+    filter: FilterResult
+    in_dead_zone: bool
+    filter_fault: bool  #: the QP could not certify a safe command (relaxed or fallback)
+
+
+class TeleopController:
+    """The pure per-tick law for one map, condition and command mode."""
+
+    def __init__(
+        self,
+        map: Map,
+        params: CoreParams | None = None,
+        condition: Condition = Condition.CBF,
+        mode: CommandMode = CommandMode.FEEDBACK,
+    ) -> None:
+        self.map = map
+        self.params = params or CoreParams()
+        self.condition = condition
+        self.mode = mode
+        self.filter = CBFFilter(map, self.params)
+        radius = self.params.vehicle_radius_m or map.vehicle_radius_m
+        self.prf = PRFField(MapGeometry.from_map(map), radius, self.params.force)
+
+    def step(
+        self, stylus_device: np.ndarray, ccw_pressed: bool, cw_pressed: bool, vehicle: VehicleSample
+    ) -> ControlOutput:
+        """One tick: stylus (m, device frame) and buttons, vehicle state -> commands and force."""
+        p = self.params
+        command = stylus_to_velocity(stylus_device, vehicle.yaw, p.teleop)
+        v = vehicle.velocity
+        u_ref = reference_acceleration(command.velocity, v, p.teleop)
+        result = self.filter.solve(vehicle.position, v, u_ref)
+        fault = not result.status.safe
+        if self.mode is CommandMode.FILTER:
+            force = no_force()
+        elif self.condition is Condition.CBF and result.status is not FilterStatus.FALLBACK:
+            force = cbf_force(result.u, result.u_ref, p.force)
+        elif self.condition is Condition.PRF:
+            force = self.prf.force(vehicle.position, v)
+        else:
+            force = no_force()
+        if self.mode is CommandMode.FEEDBACK:
+            setpoint = command.velocity
+        else:
+            setpoint = safe_velocity(v, result.u, p.teleop)
+            if not (math.isfinite(setpoint[0]) and math.isfinite(setpoint[1])):
+                setpoint = np.zeros(2)
+        return ControlOutput(
+            velocity_setpoint=setpoint,
+            yaw_rate=yaw_rate_command(ccw_pressed, cw_pressed, p.teleop),
+            force_device=world_force_to_device(force.vector, vehicle.yaw),
+            force=force,
+            v_command=command.velocity,
+            u_ref=u_ref,
+            u_safe=result.u,
+            filter=result,
+            in_dead_zone=command.in_dead_zone,
+            filter_fault=fault,
+        )
+
+
+class EngagementState(enum.Enum):
+    """Interlock states."""
+
+    WAITING_FOR_CENTRE = "waiting_for_centre"  #: before first engagement or after a fault
+    ENGAGED = "engaged"  #: operator commands flow
+    FAULT = "fault"  #: a fault is present; commands are zero
+
+
+class Engagement:
+    """Operator interlock: engage only from the dead-zone; any fault disengages.
+
+    ``update(fault, in_dead_zone)`` returns True when operator commands may flow this
+    tick. A fault (stale or invalid device sample, link loss, stale vehicle state, loop
+    stall) drops to FAULT; when it clears the state waits for the stylus to be back in
+    the dead-zone before flying again.
+    """
+
+    def __init__(self) -> None:
+        self.state = EngagementState.WAITING_FOR_CENTRE
+        self.reason = "not yet centred"
+
+    def update(self, fault: str | None, in_dead_zone: bool) -> bool:
+        if fault is not None:
+            self.state = EngagementState.FAULT
+            self.reason = fault
+            return False
+        if self.state is EngagementState.ENGAGED:
+            return True
+        if in_dead_zone:
+            self.state = EngagementState.ENGAGED
+            self.reason = ""
+            return True
+        self.state = EngagementState.WAITING_FOR_CENTRE
+        return False
+
+    @property
+    def engaged(self) -> bool:
+        return self.state is EngagementState.ENGAGED
