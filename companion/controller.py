@@ -171,3 +171,9 @@ class Engagement:
     @property
     def engaged(self) -> bool:
         return self.state is EngagementState.ENGAGED
+
+    def require_centre(self, reason: str = "re-centre to engage") -> None:
+        """Disengage until the stylus is next seen in the dead-zone (e.g. entering offboard)."""
+        if self.state is EngagementState.ENGAGED:
+            self.state = EngagementState.WAITING_FOR_CENTRE
+            self.reason = reason
