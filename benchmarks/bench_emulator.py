@@ -15,6 +15,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import socket
@@ -26,12 +27,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from companion.maps import load_map  # noqa: E402
-from sim.autopilot import Autopilot, Mode, Params  # noqa: E402
-from sim.emulator import Emulator, EmulatorConfig  # noqa: E402
-from sim.vehicle import Setpoint, Vehicle  # noqa: E402
+from companion.maps import load_map
+from sim.autopilot import Autopilot, Mode, Params
+from sim.emulator import Emulator, EmulatorConfig
+from sim.vehicle import Setpoint, Vehicle
 
 RATE_HZ = 200.0
 DT = 1.0 / RATE_HZ
@@ -39,10 +40,8 @@ DT = 1.0 / RATE_HZ
 
 def _pin_one_core() -> None:
     if hasattr(os, "sched_setaffinity"):
-        try:
+        with contextlib.suppress(OSError):
             os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
-        except OSError:
-            pass
 
 
 def _commands(i: int) -> Setpoint:
@@ -51,8 +50,8 @@ def _commands(i: int) -> Setpoint:
     return Setpoint.velocity_ned(0.9 * math.sin(0.31 * t), 0.8 * math.cos(0.23 * t), 0.0, 0.2)
 
 
-def bench_core(seconds: float) -> tuple[float, float]:
-    """(real-time factor, contact seconds) of Autopilot + Vehicle stepping in lockstep."""
+def bench_core(seconds: float) -> tuple[float, float, bool]:
+    """(real-time factor, contact seconds, crashed) of Autopilot + Vehicle in lockstep."""
     m = load_map("paper_hallway")
     ap = Autopilot(Vehicle.from_map(m, airborne=True, fixed_altitude=True), Params({"SIM_CRASH_SPD": 1.0}))
     steps = round(seconds / DT)
@@ -67,7 +66,7 @@ def bench_core(seconds: float) -> tuple[float, float]:
             ap.offboard_setpoint(sps[i // 10])
         ap.step(DT)
     wall = time.perf_counter() - t0
-    return seconds / wall, ap.vehicle.contact_time
+    return seconds / wall, ap.vehicle.contact_time, ap.vehicle.crashed
 
 
 def bench_emulator_lockstep(seconds: float) -> float:
@@ -156,9 +155,6 @@ def bench_realtime(seconds: float) -> np.ndarray:
         proc.wait(timeout=seconds + 60)
         n = emu._period_count - start_count
         periods = emu.loop_periods()[-n:] if n > 0 else np.zeros(0)
-        mode = emu.autopilot.mode
-        if mode != Mode.OFFBOARD:
-            print(f"note: emulator mode at the end: {mode.name}")
         return periods
     finally:
         if proc.poll() is None:
@@ -174,7 +170,7 @@ def main() -> int:
     args = parser.parse_args()
 
     _pin_one_core()
-    core_rtf, contact = bench_core(args.seconds)
+    core_rtf, contact, crashed = bench_core(args.seconds)
     emu_rtf = bench_emulator_lockstep(args.seconds)
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))
@@ -194,7 +190,10 @@ def main() -> int:
     ]  # fmt: skip
     for name, value, target, ok in rows:
         print(f"{name:<58}{value:>14}{target:>14}  {'yes' if ok else 'NO'}")
-    print(f"(lockstep run: {args.seconds:g} s simulated, {contact:.1f} s of wall contact)")
+    print(
+        f"(lockstep run: {args.seconds:g} s simulated, {contact:.1f} s of wall contact, "
+        f"crashed: {'yes' if crashed else 'no'})"
+    )
     return 0
 
 

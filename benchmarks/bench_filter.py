@@ -120,7 +120,7 @@ def main(argv: list[str] | None = None) -> int:
         assemble_rows(pos, vel, u_ref, settings, f._kinds, f._data, f.barriers.all_ids)
         kernel.append(time.perf_counter_ns() - t0)
     force_t = []
-    for pos, vel, u_ref in qp_states[:20000]:
+    for _pos, vel, u_ref in qp_states[:20000]:
         t0 = time.perf_counter_ns()
         cbf_force(u_ref, vel, core.force)
         force_t.append(time.perf_counter_ns() - t0)
@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         models: dict[int, GurobiPersistent] = {}
         g_times = []
         count = len(problems) if not args.quick else min(len(problems), 3000)
-        for G, h, q, prob in problems[:count]:
+        for G, _h, q, prob in problems[:count]:
             model = models.get(G.shape[0])
             if model is None:
                 model = models[G.shape[0]] = GurobiPersistent(2, G.shape[0], np.eye(2))
@@ -144,7 +144,10 @@ def main(argv: list[str] | None = None) -> int:
         g50, g99 = pct(g_times)
         k50 = pct(kernel)[0]
         gurobi_p50 = g50 + k50
-        gurobi_line = f"gurobi step (kernel + persistent Gurobi QP) p50 {g50 + k50:8.1f}  QP alone p50 {g50:8.1f} p99 {g99:8.1f}  ({count} QPs)"
+        gurobi_line = (
+            f"gurobi step (kernel + persistent Gurobi QP) p50 {g50 + k50:8.1f}  "
+            f"QP alone p50 {g50:8.1f} p99 {g99:8.1f}  ({count} QPs)"
+        )
     except Exception as exc:  # licence or import problems are reported, not fatal
         gurobi_line = f"gurobi: unavailable ({type(exc).__name__}: {exc})"
 
@@ -183,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
         fm = CBFFilter(m, core)
         st = random_states(m, per_size, seed=3, core=core)
         time_full_step(fm, st[:500], core)
-        t, nd = time_full_step(fm, st, core)
+        t, _ = time_full_step(fm, st, core)
         evaluated = np.median([len(fm.solve(*s).barriers) for s in st[:500]])
         s50, s99 = pct(t)
         size_rows.append((count, s50, s99))

@@ -36,7 +36,10 @@ class CBFParams:
     - ``p`` (1/s): the CBF gain in b'' + 2p b' + p^2 b >= 0 (a double root at -p, i.e. a
       critically damped approach). 2.0 lets the vehicle close on a wall at about
       p*b m/s when b m away (1 m/s at 0.5 m), which suits a 2 m hallway.
-    - ``margin_m`` (m): added to the vehicle radius in every barrier (0 = the paper).
+    - ``margin_m`` (m): added to the vehicle radius in every barrier. The paper has none;
+      0.1 m covers what the double-integrator model leaves out on a real link: the velocity
+      loop's lag and acceleration limit, 20-50 ms of setpoint and telemetry latency, and
+      the super-ellipse cutting box corners by up to 2 cm (see :mod:`companion.barriers`).
     - ``accel_limit`` (m/s^2 per axis) or None: optional box bounds on u in the QP.
     - ``cull_accel`` (m/s^2): acceleration the vehicle is assumed able to apply when
       deciding that a barrier cannot bind; the filter raises it when u_ref or the solution
@@ -45,7 +48,7 @@ class CBFParams:
     """
 
     p: float = 2.0
-    margin_m: float = 0.0
+    margin_m: float = 0.1
     accel_limit: float | None = None
     cull_accel: float = 10.0
     slack_weight: float = 1.0e6

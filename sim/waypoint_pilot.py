@@ -196,9 +196,16 @@ class WaypointPilot:
 
 class WallPusher:
     """A hand that pushes the stylus straight forward at ``speed`` m/s (into whatever is
-    ahead), after ``delay_s`` centred; for the filter-mode wall test."""
+    ahead), ``delay_s`` after the status display shows hand control; for the wall tests."""
 
-    def __init__(self, speed: float = 1.5, delay_s: float = 2.0, hand_stiffness: float = 150.0) -> None:
+    def __init__(
+        self,
+        perceive: Callable[[], PilotView | None] | None = None,
+        speed: float = 1.5,
+        delay_s: float = 1.0,
+        hand_stiffness: float = 150.0,
+    ) -> None:
+        self.perceive = perceive
         self.speed = speed
         self.delay_s = delay_s
         self.hand_stiffness = hand_stiffness
@@ -208,8 +215,14 @@ class WallPusher:
         self._t0 = None
 
     def act(self, state: StylusState) -> HandAction:
-        if self._t0 is None:
+        view = self.perceive() if self.perceive is not None else None
+        flying = view is not None and view.flying if self.perceive is not None else True
+        if not flying:
+            self._t0 = None
+        elif self._t0 is None:
             self._t0 = state.t
+        if self._t0 is None:
+            return HandAction(force=tuple(-self.hand_stiffness * p for p in state.position))  # type: ignore[arg-type]
         teleop = TeleopParams()
         travel = 0.0 if state.t - self._t0 < self.delay_s else teleop.dead_zone_m + teleop.gain_m_per_mps * self.speed
         want = (0.0, 0.0, -travel)

@@ -329,6 +329,7 @@ class Service:
                 self.link_status.connected = fresh
                 if fresh and not ever:
                     ever = True
+                    self.link_status.ever_connected = True
                     self._link_up.set()
                     self._event("info", "telemetry flowing")
                 elif not fresh:
@@ -363,19 +364,19 @@ class Service:
                 raise servo.error or RuntimeError("servo loop stopped")
             await asyncio.sleep(0.05)
 
-    async def _wait_for_centred_stylus(self, timeout: float) -> None:
-        """Offboard starts only with the stylus in the dead-zone (the engagement interlock)."""
-        deadline = time.monotonic() + timeout
-        warned = False
-        while time.monotonic() < deadline:
+    async def _wait_for_centred_stylus(self) -> None:
+        """Offboard starts only with the stylus in the dead-zone (the engagement interlock);
+        waits as long as it takes, reminding the operator every 5 s."""
+        last_warning = -math.inf
+        while True:
             out = self.servo.last_output if self.servo is not None else None
             if out is not None and out.in_dead_zone:
                 return
-            if not warned:
+            now = time.monotonic()
+            if now - last_warning > 5.0:
                 self._event("warning", "centre the stylus to start offboard")
-                warned = True
+                last_warning = now
             await asyncio.sleep(0.02)
-        raise LinkError("the stylus never came back to the dead-zone; offboard not started")
 
     @property
     def flying(self) -> bool:
@@ -407,7 +408,7 @@ class Service:
             if not self.link_status.connected:
                 self.phase = FlightPhase.HOLD
                 continue
-            await self._wait_for_centred_stylus(timeout)
+            await self._wait_for_centred_stylus()
             if self.servo is not None:
                 self.servo.engagement.require_centre("entering offboard")
             await self.link.start_offboard()

@@ -86,7 +86,11 @@ async def run_demo(
     m = map or load_map(cfg.map)
     port = emulator_port or free_udp_port()
     url = link_url or f"udpout://127.0.0.1:{port}"
-    cfg = replace(cfg, vehicle=replace(cfg.vehicle if cfg.vehicle else VehicleConfig(), url=url))
+    cfg = replace(
+        cfg,
+        vehicle=replace(cfg.vehicle if cfg.vehicle else VehicleConfig(), url=url),
+        control=replace(cfg.control, auto_engage=True),  # the simulated pilot engages at once
+    )
     emulator = Emulator(EmulatorConfig(map=m, fixed_altitude=True), listen=[f"udp://127.0.0.1:{port}"])
     emulator.start()
     service_ref: list[Service] = []

@@ -228,7 +228,7 @@ class ServoLoop:
         telemetry = self.vehicle_box.snapshot()
         state_age = now - telemetry.received
         if fault is None:
-            if not math.isfinite(self.vehicle_box.last_message):
+            if not self.link_status.ever_connected:
                 fault = "no telemetry yet"
             elif not self.link_status.connected or now - self.vehicle_box.last_message > safety.link_timeout_s:
                 fault = "link lost"

@@ -116,6 +116,7 @@ class LinkStatus:
     """Link-level facts shared with the servo loop (plain attributes; bool/float writes are atomic)."""
 
     connected: bool = False
+    ever_connected: bool = False
     offboard: bool = False
     autopilot: str = ""
     setpoints_sent: int = 0

@@ -14,7 +14,7 @@ R_E = 0.25
 
 def fd_check(fn, x: float, y: float, step: float = 1e-6) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(analytic grad, fd grad, analytic Hessian, fd Hessian from analytic gradients)."""
-    b, gx, gy, hxx, hxy, hyy = fn(x, y)
+    _, gx, gy, hxx, hxy, hyy = fn(x, y)
     g = np.array([gx, gy])
     H = np.array([[hxx, hxy], [hxy, hyy]])
     fd_g = np.array(
@@ -40,7 +40,7 @@ def test_wall_gradient_and_value() -> None:
         b = wall_barrier(x, y, n[0], n[1], offset, R_E)
         assert b[0] == pytest.approx(n[0] * x + n[1] * y - offset - R_E)
         fn = lambda px, py: wall_barrier(px, py, n[0], n[1], offset, R_E)  # noqa: E731
-        g, fd_g, H, fd_H = fd_check(fn, x, y)
+        g, fd_g, H, _ = fd_check(fn, x, y)
         assert_close(g, fd_g, 1.0)
         assert np.all(H == 0.0)
 

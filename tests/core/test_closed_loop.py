@@ -16,7 +16,10 @@ from companion.params import CBFParams
 HALLWAY = load_map("paper_hallway")
 PILLARS = load_map("pillar_room")
 FILTERS = {
-    (name, p): CBFFilter(m, CBFParams(p=p)) for name, m in (("hallway", HALLWAY), ("pillars", PILLARS)) for p in (1.0, 2.0, 4.0)
+    (name, p, margin): CBFFilter(m, CBFParams(p=p, margin_m=margin))
+    for name, m in (("hallway", HALLWAY), ("pillars", PILLARS))
+    for p in (1.0, 2.0, 4.0)
+    for margin in (0.0, 0.1)
 }
 DT = 1e-3  # s, the service's servo period
 
@@ -71,7 +74,7 @@ def test_pushing_into_walls_and_corners_never_violates_a_barrier(which, seed, pu
     b = m.boundary
     while True:
         pos = rng.uniform((b.north_min, b.east_min), (b.north_max, b.east_max))
-        if m.clearance(pos) > m.vehicle_radius_m + 0.02:
+        if m.clearance(pos) > m.vehicle_radius_m + f.params.margin_m + 0.02:
             break
     vel = stoppable_velocity(f, pos, rng.normal(size=2) * 1.5)
     targets = attractors(m)
@@ -99,7 +102,7 @@ def test_pushing_into_walls_and_corners_never_violates_a_barrier(which, seed, pu
 
 def test_the_same_push_without_the_filter_does_hit_the_wall() -> None:
     """Control for the property above: it can fail."""
-    f = FILTERS[("hallway", 2.0)]
+    f = FILTERS[("hallway", 2.0, 0.0)]
     pos, vel = np.array([1.0, 1.0]), np.zeros(2)
     u_ref = np.array([0.0, -20.0])  # west, into the outer wall
     for _ in range(1000):
@@ -109,7 +112,7 @@ def test_the_same_push_without_the_filter_does_hit_the_wall() -> None:
 
 
 def test_filtered_push_stops_short_of_the_wall_and_hovers_close() -> None:
-    f = FILTERS[("hallway", 2.0)]
+    f = FILTERS[("hallway", 2.0, 0.0)]
     pos, vel = np.array([1.0, 1.0]), np.zeros(2)
     u_ref = np.array([0.0, -20.0])
     for _ in range(4000):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -11,7 +12,7 @@ from companion.cbf import CBFFilter, FilterStatus
 from companion.feedback import PRFField, cbf_force, no_force, prf_force, prf_risk
 from companion.geometry import MapGeometry
 from companion.maps import parse_map
-from companion.params import ForceParams
+from companion.params import CBFParams, ForceParams
 
 PARAMS = ForceParams()
 
@@ -29,7 +30,7 @@ def room(**extra):
 
 
 def test_cbf_force_is_zero_for_a_safe_command(hallway) -> None:
-    f = CBFFilter(hallway)
+    f = CBFFilter(hallway, CBFParams(margin_m=0.0))  # the paper's barriers: hand-computed rows
     result = f.solve(np.array([5.0, 1.0]), np.array([0.5, 0.0]), np.array([1.0, 0.0]))
     assert result.status is FilterStatus.UNCONSTRAINED
     force = cbf_force(result.u, result.u_ref, PARAMS)
@@ -37,7 +38,7 @@ def test_cbf_force_is_zero_for_a_safe_command(hallway) -> None:
 
 
 def test_cbf_force_grows_with_the_violation_and_saturates(hallway) -> None:
-    f = CBFFilter(hallway)
+    f = CBFFilter(hallway, CBFParams(margin_m=0.0))  # the paper's barriers: hand-computed rows
     pos, vel = np.array([5.0, 0.5]), np.array([0.0, -0.3])  # near the west wall, drifting at it
     norms = []
     for push in (0.2, 0.5, 1.0, 1.5, 3.0, 10.0, 100.0):
@@ -47,7 +48,7 @@ def test_cbf_force_grows_with_the_violation_and_saturates(hallway) -> None:
         assert force.vector[1] >= 0.0  # pushes the hand east, away from the wall
         if not force.saturated:
             assert force.vector == pytest.approx(PARAMS.k_f * (result.u - result.u_ref))
-    assert all(b >= a for a, b in zip(norms, norms[1:], strict=False))
+    assert all(b >= a for a, b in itertools.pairwise(norms))
     assert norms[3] > norms[2] > norms[1] > norms[0] > 0.0
     # hand-computed: the row is u_y >= 2p*0.3 - p^2*0.25 = 0.2, so F = K_f (push + 0.2)
     assert norms[0] == pytest.approx(PARAMS.k_f * 0.4)

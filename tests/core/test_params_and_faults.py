@@ -15,6 +15,7 @@ def test_params_defaults_are_the_papers() -> None:
     assert p.teleop.dead_zone_m == 0.01 and p.teleop.gain_m_per_mps == 0.02
     assert p.teleop.yaw_rate == 0.038 and p.force.max_force_n == 3.3 and p.force.prf_d0_m == 0.5
     assert p.force.prf_gain == 3.3
+    assert p.cbf.margin_m == 0.1  # not the paper's: a robustness margin, see CBFParams
 
 
 @pytest.mark.parametrize(
@@ -69,7 +70,7 @@ def test_fallback_brakes_against_the_velocity(hallway) -> None:
 
 def test_infeasible_with_acceleration_limits_returns_least_violating_command(hallway) -> None:
     # 3 m/s at the west wall from 0.6 m with |u| <= 1 m/s^2: no admissible u satisfies the CBF row.
-    f = CBFFilter(hallway, CBFParams(accel_limit=1.0))
+    f = CBFFilter(hallway, CBFParams(accel_limit=1.0, margin_m=0.0))
     result = f.solve(np.array([5.0, 0.6]), np.array([0.0, -3.0]), np.array([0.0, -5.0]))
     assert result.status is FilterStatus.RELAXED
     assert result.slack > 0.0
@@ -78,7 +79,7 @@ def test_infeasible_with_acceleration_limits_returns_least_violating_command(hal
 
 
 def test_result_reports_barriers_and_active_constraints(hallway) -> None:
-    f = CBFFilter(hallway)
+    f = CBFFilter(hallway, CBFParams(margin_m=0.0))
     result = f.solve(np.array([5.0, 0.5]), np.array([0.0, -0.5]), np.array([0.0, -10.0]))
     assert result.status is FilterStatus.OPTIMAL
     assert [f.names[i] for i in result.active] == ["wall:boundary.east_min"]

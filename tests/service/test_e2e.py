@@ -1,0 +1,67 @@
+"""End to end on loopback: emulator + simulated Touch and pilot + the real service (MAVSDK)."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+from conftest import Flight, run_flight
+
+from companion.controller import CommandMode
+from companion.feedback import Condition
+from companion.service.config import ControlConfig, ServiceConfig
+from companion.service.demo import run_demo
+from sim import GROUND_TRUTH_FIELDS
+from sim.waypoint_pilot import WallPusher
+
+
+def test_demo_flies_the_paper_hallway_through_all_five_targets(hallway) -> None:
+    result = asyncio.run(run_demo(ServiceConfig(), map=hallway, timeout_s=200.0))
+    print(result.summary())
+    assert result.report.exit_code == 0, result.report.reason
+    assert result.targets_reached == [0, 1, 2, 3, 4]
+    assert not result.crashed
+    assert result.report.min_barrier >= 0.0
+    truth = result.ground_truth
+    assert truth is not None and len(truth) > 100
+    # the emulator's own ground truth: the disk never touched a wall
+    assert truth[:, GROUND_TRUTH_FIELDS.index("clearance")].min() > 0.0
+    assert truth[:, GROUND_TRUTH_FIELDS.index("in_contact")].max() == 0.0
+    assert result.report.servo["rate_hz"] > 500.0
+
+
+def push_north(seconds: float):
+    async def scenario(flight: Flight) -> None:
+        await asyncio.sleep(seconds)
+
+    return scenario
+
+
+def test_filter_mode_never_touches_the_wall_it_is_pushed_at(hallway) -> None:
+    """Stylus pushed forward (north, up lane 1 into the north wall) at 1.5 m/s for 14 s."""
+    flight = run_flight(
+        hallway,
+        push_north(14.0),
+        operator_factory=lambda perceive: WallPusher(perceive, speed=1.5, delay_s=1.0),
+        control=ControlConfig(mode=CommandMode.FILTER),
+    )
+    assert flight.report is not None and flight.report.exit_code == 0
+    north = flight.column("north")
+    clearance = flight.column("clearance")
+    assert north.max() > 8.5  # it really flew up to the wall (north wall at 10 m, radius 0.25)
+    assert clearance.min() > 0.0
+    assert flight.column("in_contact").max() == 0.0
+    assert not flight.column("crashed").any()
+
+
+def test_the_same_push_without_the_filter_hits_the_wall(hallway) -> None:
+    """Control for the test above: condition N, feedback mode, same hand."""
+    flight = run_flight(
+        hallway,
+        push_north(14.0),
+        operator_factory=lambda perceive: WallPusher(perceive, speed=1.5, delay_s=1.0),
+        control=ControlConfig(mode=CommandMode.FEEDBACK, condition=Condition.N),
+    )
+    contact = flight.column("in_contact").max() > 0 or flight.column("crashed").max() > 0
+    assert contact
+    assert np.min(flight.column("clearance")) <= 0.0 + 1e-6
