@@ -214,3 +214,35 @@ async def _wait_flying(service: Service, task: asyncio.Task[Any]) -> None:
         if task.done():
             raise AssertionError(f"service ended before flying: {task.result()}")
         await asyncio.sleep(0.05)
+
+
+class TestHand:
+    """A hand the test steers: a spring-damper towards ``target`` (device frame, m); with
+    ``nan = True`` the stylus reading turns non-finite (a broken encoder)."""
+
+    __test__ = False  # a helper, not a test class
+
+    def __init__(self) -> None:
+        self.target = (0.0, 0.0, 0.0)
+        self.nan = False
+
+    def reset(self) -> None:
+        self.target = (0.0, 0.0, 0.0)
+
+    def act(self, state: Any) -> Any:
+        from drivers.sim import HandAction
+
+        if self.nan:
+            return HandAction(position=(math.nan, 0.0, 0.0), velocity=(0.0, 0.0, 0.0))
+        k, c = 150.0, 4.0
+        force = tuple(k * (w - p) - c * v for w, p, v in zip(self.target, state.position, state.velocity, strict=True))
+        return HandAction(force=(force[0], force[1], force[2]))
+
+    def command(self, forward_mps: float = 0.0, right_mps: float = 0.0) -> None:
+        """Hold the stylus where it commands this body velocity (m/s)."""
+        speed = math.hypot(forward_mps, right_mps)
+        if speed == 0.0:
+            self.target = (0.0, 0.0, 0.0)
+            return
+        travel = 0.01 + 0.02 * speed
+        self.target = (travel * right_mps / speed, 0.0, -travel * forward_mps / speed)
