@@ -170,11 +170,10 @@ def test_filter_fault_brakes_never_the_raw_command(hallway) -> None:
 
         def step(self, *args, **kwargs):  # type: ignore[no-untyped-def]
             if self.fail:
-                original = self.filter.solve
+                fallback = self.filter._fallback
 
                 def broken(position, velocity, u_ref) -> FilterResult:  # the solver fails every time
-                    result = original(position, velocity, u_ref)
-                    return self.filter._fallback(np.asarray(velocity), np.asarray(u_ref), 0.0, "injected solver failure")
+                    return fallback(np.asarray(velocity), np.asarray(u_ref), 0.0, "injected solver failure")
 
                 self.filter.solve = broken  # type: ignore[method-assign]
                 self.fail = False
