@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import enum
+import gc
 import logging
 import math
 import time
@@ -172,6 +173,10 @@ class Service:
                 self.config.control, self.config.safety, notifier=self.notifier,
                 watchdog_interval_s=watchdog_interval_s(), on_tick=self._tick_hook,
             )  # fmt: skip
+            # Everything allocated so far (MAVSDK, numba, the map) is long-lived: move it out
+            # of the collector's sight so full collections stay short during flight.
+            gc.collect()
+            gc.freeze()
             self.servo.start()
             tasks = [
                 asyncio.create_task(self._sender(), name="setpoint sender"),

@@ -76,8 +76,12 @@ async def run_demo(
     device_options: dict[str, Any] | None = None,
     link_url: str | None = None,
     emulator_port: int | None = None,
+    emulator_process: bool = False,
 ) -> DemoResult:
-    """Fly one demo flight; returns when the pilot has reached every target (or timeout)."""
+    """Fly one demo flight; returns when the pilot has reached every target (or timeout).
+
+    ``emulator_process``: run the emulator as a separate ``haptic-cbf emulator`` process, as
+    a flight controller is on a real vehicle (crash and contact are then not reported)."""
     from drivers import create_device
     from sim import Emulator, EmulatorConfig
     from sim.waypoint_pilot import PilotView, WaypointPilot
@@ -91,8 +95,20 @@ async def run_demo(
         vehicle=replace(cfg.vehicle if cfg.vehicle else VehicleConfig(), url=url),
         control=replace(cfg.control, auto_engage=True),  # the simulated pilot engages at once
     )
-    emulator = Emulator(EmulatorConfig(map=m, fixed_altitude=True), listen=[f"udp://127.0.0.1:{port}"])
-    emulator.start()
+    process = None
+    emulator: Any = None
+    if emulator_process:
+        import subprocess
+        import sys
+
+        process = subprocess.Popen(
+            [sys.executable, "-m", "sim.cli", "emulator", "--map", str(m.source), "--fixed-altitude",
+             "--listen", f"udp://127.0.0.1:{port}"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        )  # fmt: skip
+    else:
+        emulator = Emulator(EmulatorConfig(map=m, fixed_altitude=True), listen=[f"udp://127.0.0.1:{port}"])
+        emulator.start()
     service_ref: list[Service] = []
 
     def perceive() -> PilotView | None:
@@ -117,10 +133,11 @@ async def run_demo(
             if until_done and getattr(pilot, "done", False):
                 await asyncio.sleep(0.5)  # hover over the last target for a moment
                 break
-            with emulator.lock:
-                crashed = emulator.vehicle.crashed
-            if crashed:
-                break
+            if emulator is not None:
+                with emulator.lock:
+                    crashed = emulator.vehicle.crashed
+                if crashed:
+                    break
             await asyncio.sleep(0.1)
         stop.set()
 
@@ -130,19 +147,23 @@ async def run_demo(
     finally:
         watcher.cancel()
         device.close()
-        emulator.stop()
-    with emulator.lock:
-        state = emulator.vehicle.state()
-        truth = emulator.vehicle.ground_truth.as_array() if hasattr(emulator.vehicle, "ground_truth") else None
+        if emulator is not None:
+            emulator.stop()
+        if process is not None:
+            process.terminate()
+            process.wait(10.0)
     result = DemoResult(
         report=report,
         targets_reached=list(getattr(pilot, "reached", [])),
         targets_total=len(m.targets),
-        crashed=bool(state.crashed),
-        contact_time_s=float(state.contact_time),
         flight_time_s=time.monotonic() - started,
-        ground_truth=truth,
-        emulator=emulator,
     )
-    emulator.close()
+    if emulator is not None:
+        with emulator.lock:
+            state = emulator.vehicle.state()
+            result.ground_truth = emulator.vehicle.ground_truth.as_array()
+        result.crashed = bool(state.crashed)
+        result.contact_time_s = float(state.contact_time)
+        result.emulator = emulator
+        emulator.close()
     return result
