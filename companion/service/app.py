@@ -114,6 +114,7 @@ class Service:
         self.report = ServiceReport()
         self._engage_requested = asyncio.Event()
         self._link_up = asyncio.Event()
+        self._land_requested = asyncio.Event()
         self._stop: asyncio.Event | None = None
         self._latencies = np.zeros(1 << 16)
         self._latency_count = 0
@@ -126,6 +127,11 @@ class Service:
     def request_engage(self) -> None:
         """Ask for take-off / offboard (what the button gesture does)."""
         self._engage_requested.set()
+
+    def request_land(self) -> None:
+        """Leave offboard, land and disarm (``haptic-cbf run`` maps SIGUSR1 here)."""
+        if self._loop is not None:
+            self._loop.call_soon_threadsafe(self._land_requested.set)
 
     def request_stop(self) -> None:
         if self._stop is not None:
@@ -183,6 +189,7 @@ class Service:
                 asyncio.create_task(self._link_monitor(), name="link monitor"),
                 asyncio.create_task(self._flight(), name="flight"),
                 asyncio.create_task(self._servo_monitor(), name="servo monitor"),
+                asyncio.create_task(self._lander(), name="lander"),
             ]
             if self.config.control.auto_engage:
                 self.request_engage()
@@ -368,6 +375,23 @@ class Service:
             if not servo.alive:
                 raise servo.error or RuntimeError("servo loop stopped")
             await asyncio.sleep(0.05)
+
+    async def _lander(self) -> None:
+        """On request: zero velocity, offboard -> hold, land (the autopilot disarms on touchdown)."""
+        while True:
+            await self._land_requested.wait()
+            self._land_requested.clear()
+            self._event("info", "landing on request")
+            if self.link_status.offboard:
+                self.phase = FlightPhase.HOLD
+                for _ in range(5):
+                    await self.link.send_velocity(0.0, 0.0, 0.0, self._yaw_deg())
+                    await asyncio.sleep(0.02)
+                await self.link.stop_offboard()
+                self.link_status.offboard = False
+            await self.link.land()
+            self.phase = FlightPhase.IDLE
+            self._event("info", "landing: engage again to take off")
 
     async def _wait_for_centred_stylus(self) -> None:
         """Offboard starts only with the stylus in the dead-zone (the engagement interlock);

@@ -21,6 +21,7 @@ def register(subparsers: Any) -> None:
         "--config", type=Path, help="TOML config (else $HAPTIC_CBF_CONFIG, else /etc/haptic-cbf/config.toml)"
     )
     run.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    run.add_argument("--engage", action="store_true", help="take off and start offboard at once (auto_engage)")
     run.set_defaults(func=_run)
     demo = subparsers.add_parser("demo", help="fly the paper hallway: emulator + simulated pilot + service")
     demo.add_argument("--config", type=Path, help="optional TOML config to start from")
@@ -54,12 +55,15 @@ def _run(args: argparse.Namespace) -> int:
 
     _logging(args.log_level)
     config = load_config(args.config)
+    if args.engage:
+        config = replace(config, control=replace(config.control, auto_engage=True))
     telemetry = _telemetry(config.telemetry, config, [])
 
     async def main() -> int:
         stop = asyncio.Event()
         _install_signals(stop)
         service = Service(config, telemetry=telemetry)
+        asyncio.get_running_loop().add_signal_handler(signal.SIGUSR1, service.request_land)
         report = await service.run(stop=stop)
         logging.getLogger("haptic_cbf").info("stopped: %s", report.reason)
         return report.exit_code

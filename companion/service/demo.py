@@ -128,8 +128,19 @@ async def run_demo(
     stop = asyncio.Event()
     started = time.monotonic()
 
+    interactive = sys.stdout.isatty()
+    announced = 0
+
     async def watch() -> None:
+        nonlocal announced
         while time.monotonic() - started < timeout_s:
+            reached = getattr(pilot, "reached", [])
+            while announced < len(reached):
+                print(f"  target {reached[announced] + 1} reached at {time.monotonic() - started:5.1f} s", flush=True)
+                announced += 1
+            if interactive:
+                phase = service.phase.value
+                print(f"\r  {phase:10s} {time.monotonic() - started:6.1f} s ", end="", flush=True)
             if until_done and getattr(pilot, "done", False):
                 await asyncio.sleep(0.5)  # hover over the last target for a moment
                 break

@@ -160,6 +160,7 @@ def run_flight(
     wrap_device: Callable[[Any], Any] | None = None,
     controller: Any = None,
     timeout_s: float = 120.0,
+    fixed_altitude: bool = True,
 ) -> Flight:
     """Fly ``scenario`` once the service is flying; returns the finished flight."""
     from drivers import create_device
@@ -167,7 +168,9 @@ def run_flight(
 
     async def main() -> Flight:
         port = free_udp_port()
-        emulator = Emulator(EmulatorConfig(map=m, fixed_altitude=True, airborne=airborne), listen=[f"udp://127.0.0.1:{port}"])
+        emulator = Emulator(
+            EmulatorConfig(map=m, fixed_altitude=fixed_altitude, airborne=airborne), listen=[f"udp://127.0.0.1:{port}"]
+        )
         emulator.start()
         proxy = UdpProxy(port) if use_proxy else None
         url = f"udpout://127.0.0.1:{proxy.port if proxy else port}"

@@ -226,3 +226,24 @@ def test_unexpected_exception_fails_safe_and_exits_nonzero(hallway) -> None:
     assert flight.mode() == "Hold"  # left offboard to hold on the way out
     assert float(np.linalg.norm(flight.velocity())) < 0.15  # and stopped (hold brakes to a point)
     assert math.isfinite(flight.report.min_barrier)
+
+
+def test_land_on_request_lands_and_disarms(hallway) -> None:
+    hand = TestHand()
+
+    async def scenario(flight: Flight) -> None:
+        await flying_forward(hand, 0.5)(flight)
+        hand.command()
+        flight.service.request_land()
+
+        def landed() -> bool:
+            with flight.emulator.lock:
+                return not flight.emulator.vehicle.armed
+
+        await wait_until(landed, 30.0, "touchdown and disarm")
+
+    # free altitude: the service holds 1.5 m itself until it lands
+    flight = run_flight(hallway, scenario, operator_factory=lambda _: hand, fixed_altitude=False)
+    assert flight.report is not None and flight.report.exit_code == 0
+    assert any("landing on request" in text for _, _, text in flight.report.events)
+    assert flight.column("down")[-1] > -0.1  # on the ground
