@@ -164,7 +164,28 @@ class MavsdkLink(VehicleLink):
 
         await _within(healthy(), timeout_s, "waiting for local position and home")
 
+    async def _ardupilot_guided(self) -> None:
+        """ArduCopter refuses to arm in BRAKE (where MAVSDK's offboard.stop() leaves it): switch
+        to GUIDED (custom mode 4) with a raw MAV_CMD_DO_SET_MODE through MavlinkDirect."""
+        import json
+
+        from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
+        from mavsdk.plugins.mavlink_direct.mavlink_direct import MavlinkMessage
+
+        direct = MavlinkDirectAsync(self._system)
+        sysid = await _within(self._system.get_system_id(), 3.0, "system id")
+        fields = {"target_system": sysid, "target_component": 1, "command": 176, "confirmation": 0,
+                  "param1": 1.0, "param2": 4.0, "param3": 0.0, "param4": 0.0, "param5": 0.0,
+                  "param6": 0.0, "param7": 0.0}  # fmt: skip
+        message = MavlinkMessage("COMMAND_LONG", 0, 0, sysid, 1, json.dumps(fields))
+        ack = await _within(direct.send_command(message), 5.0, "DO_SET_MODE GUIDED")
+        result = json.loads(getattr(ack, "fields_json", "{}") or "{}").get("result", 0)
+        if result != 0:
+            raise LinkError(f"ArduPilot refused GUIDED (MAV_RESULT {result})")
+
     async def arm_and_takeoff(self, altitude_m: float, timeout_s: float) -> None:
+        if self.autopilot == "ardupilot":
+            await self._ardupilot_guided()
         with contextlib.suppress(LinkError):
             await _within(self._action.set_takeoff_altitude(float(altitude_m)), 3.0, "set takeoff altitude")
         await _within(self._action.arm(), 10.0, "arm")
