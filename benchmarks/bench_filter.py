@@ -14,6 +14,7 @@ targets are stated in. Times are per call, microseconds, perf_counter_ns.
 from __future__ import annotations
 
 import argparse
+import gc
 import math
 import sys
 import time
@@ -77,6 +78,10 @@ def main(argv: list[str] | None = None) -> int:
     f = CBFFilter(hallway, core)
     states = random_states(hallway, n, seed=1, core=core)
     time_full_step(f, states[:2000], core)  # warm up: numba, one piqp instance per row count
+    # The 100k states are long-lived objects; freeze them so the collector does not rescan
+    # them during timing (the service does the same before flight).
+    gc.collect()
+    gc.freeze()
 
     full, needed = time_full_step(f, states, core)
     qp_states = [s for s, nd in zip(states, needed, strict=True) if nd]
@@ -186,6 +191,8 @@ def main(argv: list[str] | None = None) -> int:
         fm = CBFFilter(m, core)
         st = random_states(m, per_size, seed=3, core=core)
         time_full_step(fm, st[:500], core)
+        gc.collect()
+        gc.freeze()
         t, _ = time_full_step(fm, st, core)
         evaluated = np.median([len(fm.solve(*s).barriers) for s in st[:500]])
         s50, s99 = pct(t)
