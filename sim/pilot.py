@@ -1,0 +1,590 @@
+"""A simulated human pilot holding the stylus of the ``sim`` haptic device.
+
+The pilot flies first-person like the paper's subjects (Sec. IV): it knows the hallway's
+layout from the overhead view it was shown (a route through the targets, :class:`Route`),
+and at every visual update it perceives, with noise and a reaction delay, where the
+vehicle is, how fast it moves, the next target, and how far the walls are (nearest wall
+and the wall ahead along the intended direction, :class:`Scene`). It never sees barrier
+values, the CBF's safe command or the force law. It turns that into an intended stylus
+position through the (learnt) rate-control mapping and holds it with a hand modelled as a
+spring-damper on the stylus; hand mass is added to the stylus mass of the simulated
+device, so the rendered force physically moves the stylus (and the velocity command)
+exactly as much as the hand's compliance allows.
+
+Pipeline per visual update (every ``update_period_s`` = 40 ms, 25 Hz)::
+
+    true state --(+ OU position noise, velocity noise; + delay tau)--> percept
+    percept --(route progress, lookahead T_L |v|, speed profile v_pref/a_lat/a_dec,
+               time-to-contact guard on the wall ahead, wall-avoid reflex)--> v_des
+    v_des --(body frame, dead-zone + gain, known centring spring, motor noise)--> intent
+    attention lapse: the intent is frozen (the hand keeps its posture) for its duration
+
+Per device period the hand force is ``F = k_h (intent - x) - c_h x_dot`` in the
+horizontal plane and holds the stylus at the plane height vertically.
+
+Where each parameter comes from (per-subject values are drawn from :class:`Population`
+with a seed; the medians marked *calibrated* were tuned on condition N only, see
+"Calibration" below; everything else comes from the literature or the paper):
+
+- ``reaction_s`` ~ N(0.25, 0.04) s, clipped [0.15, 0.40]: visuomotor delay of manual
+  tracking, McRuer's crossover model tau_e ~ 0.2-0.35 s (McRuer & Jex 1967).
+- ``lookahead_s`` ~ N(1.0, 0.15) s: preview time of steering (Land & Horwood 1995 "far
+  point" ~ 1 s ahead).
+- ``v_pref`` lognormal, median *calibrated* 1.35 m/s, sigma 0.15: cruise speed preference
+  ("as quickly as possible, without colliding"); the only guidance in the project is the
+  "mean speed ~0.5-1 m/s" note in :mod:`sim.vehicle`.
+- ``a_lat`` lognormal, median 1.1 m/s^2, sigma 0.25: lateral acceleration the pilot
+  accepts in a turn (sets the corner speed sqrt(a_lat / curvature)); drivers' comfortable
+  lateral acceleration is ~1-2 m/s^2 at low speed, the lower end for a 2 m hallway.
+- ``a_dec`` lognormal, median 1.5 m/s^2, sigma 0.2: deceleration the pilot plans with
+  before a turn; the vehicle's velocity loop (tau 0.55 s) brakes at ~2.7 m/s^2 from
+  1.5 m/s, so planned braking is feasible but late by the reaction delay.
+- ``ttc_s`` N(0.9, 0.15) s: time-to-contact kept to the wall ahead (Lee 1976 tau;
+  braking onset at tau ~ 1 s in driving).
+- ``pos_noise_m`` lognormal, median *calibrated* 0.072 m, sigma 0.25, ``noise_tau_s``
+  1.0 s: slowly drifting error of the perceived position in a 2 m hallway (prior: ~4 % of
+  the hallway width, a Weber fraction for visual distance, Cutting & Vishton 1995);
+  tripled when the motion direction is outside the camera's 90 deg field of view (flying
+  sideways or backwards the pilot relies on the bottom camera).
+- ``vel_noise`` 0.1 (fraction of speed) + 0.05 m/s: speed perception from optic flow
+  (Weber fraction ~0.1, Snowden et al. 1998).
+- ``motor_noise`` 0.08: signal-dependent motor noise, s.d. proportional to the command
+  (Harris & Wolpert 1998; force variability 5-10 %, Jones et al. 2002).
+- ``hand_k`` lognormal median 120 N/m, sigma 0.25; ``hand_zeta`` 0.7; ``hand_mass_kg``
+  0.25 kg: endpoint stiffness of a relaxed hand-wrist holding a pen-like stylus
+  (50-300 N/m, Hajian & Howe 1997; Kuchenbecker et al. 2003), damping ratio of the arm
+  ~0.5-0.8 (Hogan 1985); effective mass of fingers and hand (~0.2-0.3 kg).
+- ``lapse_rate_per_min`` lognormal median 2.0 /min, sigma 0.7 and
+  ``lapse_mean_s`` 0.7 s (exponential durations, capped 2.5 s): attention lapses / glances
+  away (mind-wandering and visual distraction episodes of 0.5-2 s, Wickens & Hollands;
+  driving glance studies, Klauer et al. 2006). The wide individual spread (sigma 0.7)
+  makes a few subjects lapse-prone, as individual differences go.
+- ``start_delay_s`` U(0.5, 1.5) s: time before the first stylus motion.
+- ``target_speed`` 0.9 m/s: speed when passing over a target (target radius 0.3 m).
+
+The pilot never yaws: at the paper's 0.038 rad/s a 90 deg turn takes 41 s, longer than a
+trial, so like most subjects it translates sideways with the stylus (fixed heading).
+
+Calibration (condition N only, 12 subjects x 8 trials, seed 0, the paper's map, servo
+25 Hz / physics 50 Hz, the benchmark's rates): the two *calibrated* medians were searched
+on a grid so that condition N gives about 23 of 96 crashes (paper: 23). Crashes in N
+(failures of 96 | mean T_trial of successes):
+
+    v_pref | pos_noise_m   0.070       0.072       0.075       0.080
+    1.30                   15 | 32.1   -           -           26 | 32.8
+    1.35                   -           22 | 31.8   26 | 31.9   -
+    1.40                   18 | 31.1   -           -           35 | 32.5
+
+(A first version with a 0.5 m minimum aim distance crashed 36/96 at 1.45 / 0.08; the
+1.0 m minimum, Land & Horwood's far point, brought that to 28 before the grid above.)
+Chosen: v_pref 1.35 m/s, pos_noise 0.072 m (22 crashes). Drawing other subjects moves
+the count a lot: 1.35 / 0.075 gives 26 with seed 0 and 15 with seed 1, more than the
+Poisson noise sqrt(23) ~ 5 of the paper's own count. T_trial hardly moves with v_pref
+(corners and targets cap the speed) and was not tuned: the paper gives T_trial only in its Fig. 4, not as a
+number, so the model's ~32 s (V_avg ~1.1 m/s on the 32 m route, D_total ~36 m) is a
+prediction too, near the 0.5-1 m/s the :mod:`sim.vehicle` note assumes. The lapse rate
+was not tuned (crashed and safe trials had the same number of lapses, ~1 per trial); the
+crashes come mostly from noisy perception while flying sideways or backwards along the
+east lane, and from overshoot at the corners. PRF and CBF were then run with the same
+population unchanged; their outcomes are predictions (see the report). At the time of
+writing (core defaults incl. the 0.1 m CBF margin, seed 0, 25/50 Hz) they were PRF 10
+and CBF 5 failures of 96 (paper: 25 and 3): the model reproduces CBF's benefit but
+predicts that PRF helps too, unlike the paper's subjects.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections import deque
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, fields, replace
+from typing import Any
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from companion.maps import Map
+from companion.params import TeleopParams
+from companion.teleop import world_to_body
+from drivers.sim import HandAction, PaperSprings, StylusState
+from sim.collision import CollisionMap
+
+__all__ = [
+    "Observation",
+    "Pilot",
+    "PilotParams",
+    "Population",
+    "Route",
+    "Scene",
+    "draw_subjects",
+]
+
+
+# ----------------------------------------------------------------------------- params
+@dataclass(frozen=True)
+class PilotParams:
+    """One subject's parameters (units in the names; see the module docstring)."""
+
+    v_pref: float = 1.35  # m/s
+    a_lat: float = 1.1  # m/s^2
+    a_dec: float = 1.5  # m/s^2
+    reaction_s: float = 0.25  # s
+    lookahead_s: float = 1.0  # s
+    ttc_s: float = 0.9  # s
+    pos_noise_m: float = 0.072  # m
+    noise_tau_s: float = 1.0  # s
+    vel_noise: float = 0.1  # fraction of speed
+    motor_noise: float = 0.08  # fraction of the command
+    hand_k: float = 120.0  # N/m
+    hand_zeta: float = 0.7  # 1
+    hand_mass_kg: float = 0.25  # kg
+    lapse_rate_per_min: float = 2.0  # 1/min
+    lapse_mean_s: float = 0.7  # s
+    start_delay_s: float = 1.0  # s
+    target_speed: float = 0.9  # m/s
+    wall_reflex_m: float = 0.3  # m of perceived clearance below which the pilot steers away
+    lookahead_min_m: float = 1.0  # m, shortest aim-point distance
+
+    def as_dict(self) -> dict[str, float]:
+        return {k: float(v) for k, v in asdict(self).items()}
+
+
+@dataclass(frozen=True)
+class Population:
+    """The distributions per-subject :class:`PilotParams` are drawn from.
+
+    Lognormal entries are (median, sigma of log); normal entries (mean, sd, lo, hi).
+    """
+
+    v_pref: tuple[float, float] = (1.35, 0.15)
+    a_lat: tuple[float, float] = (1.1, 0.25)
+    a_dec: tuple[float, float] = (1.5, 0.2)
+    hand_k: tuple[float, float] = (120.0, 0.25)
+    pos_noise_m: tuple[float, float] = (0.072, 0.25)
+    lapse_rate_per_min: tuple[float, float] = (2.0, 0.7)
+    reaction_s: tuple[float, float, float, float] = (0.25, 0.04, 0.15, 0.40)
+    lookahead_s: tuple[float, float, float, float] = (1.0, 0.15, 0.6, 1.5)
+    ttc_s: tuple[float, float, float, float] = (0.9, 0.15, 0.5, 1.4)
+    start_delay_s: tuple[float, float] = (0.5, 1.5)  # uniform
+
+    def with_updates(self, **values: Any) -> Population:
+        """A copy with some distributions replaced (e.g. ``v_pref=(1.6, 0.15)``)."""
+        names = {f.name for f in fields(self)}
+        for key in values:
+            if key not in names:
+                raise ValueError(f"Population has no field {key!r}")
+        return replace(self, **values)
+
+    def draw(self, rng: np.random.Generator) -> PilotParams:
+        """One subject."""
+
+        def logn(spec: tuple[float, float]) -> float:
+            return float(spec[0] * math.exp(spec[1] * rng.standard_normal()))
+
+        def norm(spec: tuple[float, float, float, float]) -> float:
+            return float(np.clip(spec[0] + spec[1] * rng.standard_normal(), spec[2], spec[3]))
+
+        return PilotParams(
+            v_pref=logn(self.v_pref),
+            a_lat=logn(self.a_lat),
+            a_dec=logn(self.a_dec),
+            hand_k=logn(self.hand_k),
+            pos_noise_m=logn(self.pos_noise_m),
+            lapse_rate_per_min=logn(self.lapse_rate_per_min),
+            reaction_s=norm(self.reaction_s),
+            lookahead_s=norm(self.lookahead_s),
+            ttc_s=norm(self.ttc_s),
+            start_delay_s=float(rng.uniform(*self.start_delay_s)),
+        )
+
+
+def draw_subjects(n: int, seed: int, population: Population | None = None) -> list[PilotParams]:
+    """``n`` subjects, subject ``i`` from ``default_rng([seed, i])`` (stable when n changes)."""
+    pop = population or Population()
+    return [pop.draw(np.random.default_rng([seed, 0x5EB, i])) for i in range(n)]
+
+
+# ------------------------------------------------------------------------------ scene
+class Scene:
+    """What the first-person view shows of the hallway: distances to real walls (m).
+
+    Uses the emulator's exact nearest-surface query (true geometry, not the CBF's
+    super-ellipses or barrier values); the pilot adds its own perception noise.
+    """
+
+    def __init__(self, m: Map, cutoff_m: float = 3.0) -> None:
+        self.map = m
+        self.radius = m.vehicle_radius_m
+        self.cutoff = float(cutoff_m)
+        self.collision = CollisionMap.from_map(m, cutoff=self.cutoff)
+
+    def nearest(self, p: np.ndarray) -> tuple[float, np.ndarray]:
+        """(distance from the vehicle centre to the nearest surface m, unit normal away from it)."""
+        d, nx, ny, _, _ = self.collision.query(float(p[0]), float(p[1]))
+        return float(d), np.array((nx, ny))
+
+    def ray(self, p: np.ndarray, direction: np.ndarray, max_range: float = 6.0) -> float:
+        """Free distance (m) from ``p`` along unit ``direction`` to a surface (sphere tracing)."""
+        s = 0.0
+        x, y = float(p[0]), float(p[1])
+        dx, dy = float(direction[0]), float(direction[1])
+        for _ in range(32):
+            d = self.collision.query(x + s * dx, y + s * dy)[0]
+            if d < 0.02:
+                return s
+            s += min(d, self.cutoff)
+            if s >= max_range:
+                return max_range
+        return min(s, max_range)
+
+
+# ------------------------------------------------------------------------------ route
+@dataclass(frozen=True)
+class Route:
+    """The pilot's mental route: a smooth path (m, NED) from the start through every target.
+
+    ``points`` (n, 2), ``s`` arc length (n,), ``target_index`` the path index of each
+    target, ``curvature`` (1/m, n).
+    """
+
+    points: np.ndarray
+    s: np.ndarray
+    target_index: tuple[int, ...]
+    curvature: np.ndarray
+
+    @classmethod
+    def plan(cls, m: Map, resolution_m: float = 0.1, smooth_m: float = 0.35) -> Route:
+        """Shortest clearance-weighted grid path through the targets, smoothed and resampled."""
+        r = m.vehicle_radius_m
+        pts = [m.start.position, *[np.array(t.position) for t in m.targets]]
+        if m.boundary is not None:
+            lo = np.array((m.boundary.north_min, m.boundary.east_min))
+            hi = np.array((m.boundary.north_max, m.boundary.east_max))
+        else:
+            allp = np.array(pts)
+            lo, hi = allp.min(axis=0) - 5.0, allp.max(axis=0) + 5.0
+        nx = math.ceil((hi[0] - lo[0]) / resolution_m) + 1
+        ny = math.ceil((hi[1] - lo[1]) / resolution_m) + 1
+        if nx * ny > 400_000:
+            raise ValueError(f"map {m.name!r} too large for the route planner ({nx}x{ny} cells)")
+        col = CollisionMap.from_map(m, cutoff=3.0)
+        gx = lo[0] + resolution_m * np.arange(nx)
+        gy = lo[1] + resolution_m * np.arange(ny)
+        clear = np.empty((nx, ny))
+        for i in range(nx):
+            for j in range(ny):
+                clear[i, j] = col.query(float(gx[i]), float(gy[j]))[0] - r
+        free = clear > 0.05
+        idx = -np.ones((nx, ny), dtype=np.int64)
+        idx[free] = np.arange(int(free.sum()))
+        weight = 1.0 + 0.6 / np.maximum(clear, 0.05)
+        rows: list[np.ndarray] = []
+        cols: list[np.ndarray] = []
+        vals: list[np.ndarray] = []
+        for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
+            j0, j1 = max(0, -dj), ny - max(0, dj)
+
+            def a_of(arr: np.ndarray, di: int = di, j0: int = j0, j1: int = j1) -> np.ndarray:
+                return arr[0 : nx - di, j0:j1]
+
+            def b_of(arr: np.ndarray, di: int = di, dj: int = dj, j0: int = j0, j1: int = j1) -> np.ndarray:
+                return arr[di:nx, j0 + dj : j1 + dj]
+
+            ok = a_of(free) & b_of(free)
+            length = resolution_m * math.hypot(di, dj)
+            rows.append(a_of(idx)[ok])
+            cols.append(b_of(idx)[ok])
+            vals.append(0.5 * (a_of(weight)[ok] + b_of(weight)[ok]) * length)
+        n_free = int(free.sum())
+        graph = coo_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(n_free, n_free)
+        ).tocsr()
+        coords = np.stack(np.meshgrid(gx, gy, indexing="ij"), axis=-1)[free]
+
+        def cell(p: np.ndarray) -> int:
+            i = round((p[0] - lo[0]) / resolution_m)
+            j = round((p[1] - lo[1]) / resolution_m)
+            if 0 <= i < nx and 0 <= j < ny and idx[i, j] >= 0:
+                return int(idx[i, j])
+            d = np.hypot(coords[:, 0] - p[0], coords[:, 1] - p[1])
+            return int(np.argmin(d))
+
+        path: list[np.ndarray] = [pts[0]]
+        target_raw: list[int] = []
+        for a_pt, b_pt in itertools.pairwise(pts):
+            src, dst = cell(a_pt), cell(b_pt)
+            dist, pred = dijkstra(graph, directed=False, indices=src, return_predecessors=True)
+            if not math.isfinite(float(dist[dst])):
+                raise ValueError(f"map {m.name!r}: no route to target at {b_pt.tolist()}")
+            leg = [dst]
+            guard = 0
+            while leg[-1] != src and guard < n_free:
+                leg.append(int(pred[leg[-1]]))
+                guard += 1
+            leg.reverse()
+            path.extend(coords[k] for k in leg[1:])
+            path.append(b_pt)
+            target_raw.append(len(path) - 1)
+        raw = np.array(path)
+        return cls._finish(raw, target_raw, col, r, smooth_m)
+
+    @classmethod
+    def _finish(cls, raw: np.ndarray, target_raw: list[int], col: CollisionMap, r: float, smooth_m: float) -> Route:
+        seg = np.hypot(*np.diff(raw, axis=0).T)
+        s_raw = np.concatenate(([0.0], np.cumsum(seg)))
+        step = 0.05
+        s = np.arange(0.0, s_raw[-1], step)
+        s = np.append(s, s_raw[-1])
+        pts = np.stack([np.interp(s, s_raw, raw[:, 0]), np.interp(s, s_raw, raw[:, 1])], axis=1)
+        target_s = [float(s_raw[k]) for k in target_raw]
+        for sigma in (smooth_m, smooth_m / 2, 0.0):
+            sm = _gaussian_smooth(pts, sigma / step) if sigma > 0 else pts
+            ok = all(col.query(float(q[0]), float(q[1]))[0] - r > 0.02 for q in sm)
+            if ok:
+                pts = sm
+                break
+        # pin the targets: the route passes exactly over each target centre
+        tidx = tuple(int(np.argmin(np.abs(s - ts))) for ts in target_s)
+        for k, i in zip(tidx, range(len(tidx)), strict=True):
+            pts[k] = raw[target_raw[i]]
+        seg = np.hypot(*np.diff(pts, axis=0).T)
+        s = np.concatenate(([0.0], np.cumsum(seg)))
+        heading = np.unwrap(np.arctan2(np.gradient(pts[:, 1]), np.gradient(pts[:, 0])))
+        ds = np.maximum(np.gradient(s), 1e-6)
+        curvature = np.abs(np.gradient(heading) / ds)
+        curvature = _gaussian_smooth(curvature[:, None], 0.2 / step)[:, 0]
+        return cls(pts, s, tidx, curvature)
+
+    @property
+    def step(self) -> float:
+        """Mean spacing of the path points (m)."""
+        return self.length / max(len(self.s) - 1, 1)
+
+    @property
+    def length(self) -> float:
+        """Total length (m)."""
+        return float(self.s[-1])
+
+    def speed_profile(self, v_pref: float, a_lat: float, a_dec: float, target_speed: float) -> np.ndarray:
+        """Planned speed along the route (m/s): corner limit sqrt(a_lat/kappa), slowed over
+        targets, and a backward pass with deceleration ``a_dec``."""
+        v = np.minimum(v_pref, np.sqrt(a_lat / np.maximum(self.curvature, 1e-6)))
+        for k in self.target_index:
+            v[k] = min(v[k], target_speed)
+        ds = np.diff(self.s)
+        for i in range(len(v) - 2, -1, -1):
+            v[i] = min(v[i], math.sqrt(v[i + 1] ** 2 + 2.0 * a_dec * ds[i]))
+        return v
+
+    def project(self, p: np.ndarray, lo: int, hi: int) -> int:
+        """Index of the path point nearest ``p`` among indices [lo, hi)."""
+        lo = max(0, lo)
+        hi = min(len(self.s), max(hi, lo + 1))
+        seg = self.points[lo:hi]
+        d = (seg[:, 0] - p[0]) ** 2 + (seg[:, 1] - p[1]) ** 2
+        return lo + int(np.argmin(d))
+
+
+def _gaussian_smooth(x: np.ndarray, sigma_samples: float) -> np.ndarray:
+    """Gaussian smoothing along axis 0 with edge padding; endpoints unchanged."""
+    if sigma_samples <= 0:
+        return x.copy()
+    half = math.ceil(3 * sigma_samples)
+    k = np.exp(-0.5 * (np.arange(-half, half + 1) / sigma_samples) ** 2)
+    k /= k.sum()
+    padded = np.concatenate([np.repeat(x[:1], half, axis=0), x, np.repeat(x[-1:], half, axis=0)])
+    out = np.stack([np.convolve(padded[:, c], k, mode="valid") for c in range(x.shape[1])], axis=1)
+    out[0], out[-1] = x[0], x[-1]
+    return out
+
+
+# ------------------------------------------------------------------------------ pilot
+@dataclass(frozen=True, slots=True)
+class Observation:
+    """The true state the pilot's eyes sample: position (m, NED), velocity (m/s), yaw
+    (rad) and the index of the next target not yet inspected (the display shows it)."""
+
+    position: np.ndarray
+    velocity: np.ndarray
+    yaw: float
+    next_target: int
+
+
+ObservationSource = Callable[[], Observation]
+_COS45 = math.cos(math.radians(45.0))
+
+
+class Pilot:
+    """The human-operator model; implements :class:`drivers.sim.Operator`.
+
+    ``observe`` returns the current true vehicle state (the harness binds it to the
+    emulated vehicle); ``rng`` drives all noise of one trial. The simulated device's mass
+    must include ``params.hand_mass_kg`` (see :meth:`device_mass`).
+    """
+
+    def __init__(
+        self,
+        params: PilotParams,
+        route: Route,
+        scene: Scene,
+        observe: ObservationSource,
+        rng: np.random.Generator,
+        *,
+        teleop: TeleopParams | None = None,
+        springs: PaperSprings | None = None,
+        update_period_s: float = 0.04,
+        plane_height_m: float = 0.0,
+    ) -> None:
+        self.params = params
+        self.route = route
+        self.scene = scene
+        self.observe = observe
+        self.rng = rng
+        self.teleop = teleop or TeleopParams()
+        self.springs = springs if springs is not None else PaperSprings()
+        self.update_period = float(update_period_s)
+        self.plane_height = float(plane_height_m)
+        self.profile = route.speed_profile(params.v_pref, params.a_lat, params.a_dec, params.target_speed)
+        self._noise_decay = math.exp(-self.update_period / params.noise_tau_s)
+        self._noise_gain = math.sqrt(1.0 - self._noise_decay**2)
+        self.wall_reflex_gain = 1.5  # m/s of sideways command at zero perceived clearance
+        self.reset()
+
+    @staticmethod
+    def device_mass(params: PilotParams, stylus_mass_kg: float = 0.045) -> float:
+        """Stylus + hand point mass (kg) for :class:`drivers.sim.SimDevice` (Touch stylus ~45 g)."""
+        return stylus_mass_kg + params.hand_mass_kg
+
+    @property
+    def hand_damping(self) -> float:
+        """c_h = 2 zeta sqrt(k_h m) (N s/m)."""
+        p = self.params
+        return 2.0 * p.hand_zeta * math.sqrt(p.hand_k * self.device_mass(p))
+
+    def reset(self) -> None:
+        """Start of a trial."""
+        self.t0: float | None = None
+        self.next_update = 0.0
+        self.intent = np.zeros(2)  # (x right, z towards operator) m, device frame
+        self.noise_p = np.zeros(2)
+        self.buffer: deque[tuple[float, np.ndarray, np.ndarray, float, int]] = deque(maxlen=256)
+        self.progress = 0
+        self.lapse_until = -1.0
+        self.lapses = 0
+        self.lapse_time = 0.0
+
+    # -- perception
+    def _perceive(self, t: float) -> tuple[np.ndarray, np.ndarray, float, int] | None:
+        """Sample the view now (with noise) and return the percept of ``reaction_s`` ago."""
+        p = self.params
+        obs = self.observe()
+        a = self._noise_decay
+        v = obs.velocity[:2]
+        vn, ve = float(v[0]), float(v[1])
+        speed = math.hypot(vn, ve)
+        z = self.rng.standard_normal(4)
+        # out of the camera's 90 deg field of view: motion not seen, position less certain
+        in_view = speed < 0.2 or (math.cos(obs.yaw) * vn + math.sin(obs.yaw) * ve) >= _COS45 * speed
+        sigma = p.pos_noise_m * (1.0 if in_view else 3.0) * self._noise_gain
+        self.noise_p = a * self.noise_p + sigma * z[:2]
+        sv = p.vel_noise * speed + 0.05
+        self.buffer.append((t, obs.position[:2] + self.noise_p, v + sv * z[2:], obs.yaw, obs.next_target))
+        target_time = t - p.reaction_s + 1e-9
+        buf = self.buffer
+        while len(buf) > 1 and buf[1][0] <= target_time:
+            buf.popleft()
+        first = buf[0]
+        if first[0] > target_time:
+            return None
+        return first[1], first[2], first[3], first[4]
+
+    # -- decision
+    def _decide(self, t: float) -> None:
+        p = self.params
+        percept = self._perceive(t)
+        if self.t0 is None:
+            self.t0 = t
+        if percept is None or t - self.t0 < p.start_delay_s:
+            return
+        if t < self.lapse_until:  # attention lapse: the hand keeps its posture
+            self.lapse_time += self.update_period
+            return
+        z = self.rng.random(3)
+        if z[0] < p.lapse_rate_per_min / 60.0 * self.update_period:
+            duration = min(2.5, -p.lapse_mean_s * math.log(max(float(z[1]), 1e-12)))
+            self.lapse_until = t + duration
+            self.lapses += 1
+            return
+        pos, vel, yaw, k = percept
+        route = self.route
+        n_targets = len(route.target_index)
+        if k >= n_targets:
+            self.intent = np.zeros(2)
+            return
+        speed = math.hypot(float(vel[0]), float(vel[1]))
+        # route progress: search a window ahead of the last progress (never past the target)
+        limit = route.target_index[k] + 1
+        self.progress = route.project(pos, self.progress - 10, min(self.progress + 60, limit))
+        i = self.progress
+        ahead = max(p.lookahead_min_m, p.lookahead_s * speed)
+        j = min(i + int(ahead / route.step), route.target_index[k])
+        aim = route.points[j]
+        dx, dy = float(aim[0] - pos[0]), float(aim[1] - pos[1])
+        dist_aim = math.hypot(dx, dy)
+        if dist_aim < 1e-3:
+            nxt = route.points[min(j + 1, len(route.s) - 1)]
+            dx, dy = float(nxt[0] - pos[0]), float(nxt[1] - pos[1])
+            dist_aim = max(math.hypot(dx, dy), 1e-6)
+        direction = np.array((dx / dist_aim, dy / dist_aim))
+        v_des = float(self.profile[i])
+        target_pos = route.points[route.target_index[k]]
+        d_target = math.hypot(float(target_pos[0] - pos[0]), float(target_pos[1] - pos[1]))
+        v_des = min(v_des, max(p.target_speed, d_target * 1.5))
+        # time-to-contact guard on the wall ahead (perceived with 10 % noise)
+        ray_error = 0.17 * (2.0 * float(z[2]) - 1.0)  # uniform, s.d. 10 %
+        free = (self.scene.ray(pos, direction, 3.0) - self.scene.radius) * (1.0 + ray_error)
+        v_des = min(v_des, max(0.2, free / p.ttc_s))
+        command = direction * v_des
+        # wall-avoid reflex from the perceived nearest wall
+        clearance, normal = self.scene.nearest(pos)
+        clearance -= self.scene.radius
+        if clearance < p.wall_reflex_m:
+            command = command + normal * (self.wall_reflex_gain * (p.wall_reflex_m - clearance) / p.wall_reflex_m)
+        self.intent = self._stylus_for(command, yaw)
+
+    def _stylus_for(self, v_world: np.ndarray, yaw: float) -> np.ndarray:
+        """Intended stylus (x, z) in m for a velocity command (m/s, world), with motor noise."""
+        tp = self.teleop
+        body = world_to_body(v_world, yaw)
+        speed = math.hypot(float(body[0]), float(body[1]))
+        if speed < 0.05:
+            return np.zeros(2)
+        speed = min(speed, tp.max_speed)
+        radius = tp.dead_zone_m + speed * tp.gain_m_per_mps
+        # the pilot has learnt to push against the device's light centring spring
+        radius *= (self.params.hand_k + self.springs.centring_stiffness) / self.params.hand_k
+        unit = body / math.hypot(float(body[0]), float(body[1]))
+        forward, right = unit * radius
+        intent = np.array((right, -forward))
+        intent += self.params.motor_noise * radius * self.rng.standard_normal(2)
+        return intent
+
+    # -- the Operator protocol
+    def act(self, state: StylusState) -> HandAction:
+        """Hand force (N, device frame) for this device period."""
+        t = state.t
+        guard = 0
+        while t + 1e-12 >= self.next_update and guard < 1000:
+            self._decide(self.next_update)
+            self.next_update += self.update_period
+            guard += 1
+        k = self.params.hand_k
+        c = self.hand_damping
+        x, y, z = state.position
+        vx, vy, vz = state.velocity
+        fx = k * (float(self.intent[0]) - x) - c * vx
+        fz = k * (float(self.intent[1]) - z) - c * vz
+        fy = k * (self.plane_height - y) - c * vy
+        return HandAction(force=(fx, fy, fz))

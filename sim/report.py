@@ -1,0 +1,230 @@
+"""A Markdown report of a (simulated or real) study run, with PNG figures.
+
+- ``fig3_failures.png``: failed trials per condition as bars stacked by subject (the
+  paper's Fig. 3).
+- ``fig4_metrics.png``: D_total, T_trial, V_avg and T_collision per condition, mean +-
+  s.e.m. over subjects' means of successful trials with the subjects as dots, and the
+  Tukey-significant pairs bracketed (the paper's Fig. 4).
+- ``report.md``: the run's setup, the pilot calibration, the table of this run next to
+  the paper's reported numbers (Sec. V), and notes.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from sim.metrics import METRIC_NAMES
+from sim.stats import Analysis, analyse, failure_table, subject_means
+
+__all__ = ["PAPER", "figure_failures", "figure_metrics", "write_report"]
+
+#: The paper's reported numbers (Zhang, Yang & Khurshid, Sec. V). The PRF-vs-N ratio is
+#: only in a LaTeX comment of the source, not in the printed text.
+PAPER: dict[str, Any] = {
+    "failures": {"N": 23, "PRF": 25, "CBF": 3},
+    "trials_per_condition": 96,
+    "rate_ratios": {
+        ("CBF", "N"): (0.18, 0.067, 0.541, "<0.001"),
+        ("CBF", "PRF"): (0.16, 0.0559, 0.46, "<0.001"),
+        ("PRF", "N"): (1.07, 0.41, 3.38, "0.773 (source comment)"),
+    },
+    "anova": {
+        "d_total": (9.15, 0.0013, "PRF > N, PRF > CBF; N vs CBF n.s."),
+        "t_trial": (6.34, 0.0067, "CBF < PRF; N vs PRF, N vs CBF n.s."),
+        "v_avg": (1.97, 0.16, "n.s."),
+        "t_collision": (1.34, 0.28, "n.s."),
+    },
+}
+
+_LABELS = {
+    "d_total": ("D_total", "m"),
+    "t_trial": ("T_trial", "s"),
+    "v_avg": ("V_avg", "m/s"),
+    "t_collision": ("T_collision", "s"),
+}
+
+
+def figure_failures(rows: pd.DataFrame, conditions: Sequence[str], path: Path) -> Path:
+    """Fig. 3: failures per condition stacked by subject."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    table = failure_table(rows, conditions)
+    wide = table.pivot(index="subject", columns="condition", values="failures").reindex(columns=list(conditions))
+    fig, ax = plt.subplots(figsize=(5.5, 4.0))
+    bottom = np.zeros(len(conditions))
+    cmap = plt.get_cmap("tab20")
+    for i, (subject, counts) in enumerate(wide.iterrows()):
+        vals = counts.to_numpy(float)
+        if vals.sum() == 0:
+            continue
+        ax.bar(list(conditions), vals, bottom=bottom, color=cmap(i % 20), edgecolor="white", linewidth=0.5)
+        for j, v in enumerate(vals):
+            if v > 0:
+                ax.text(j, bottom[j] + v / 2, f"S{int(str(subject)) + 1}", ha="center", va="center", fontsize=7)
+        bottom += vals
+    for j, total in enumerate(bottom):
+        ax.text(j, total + 0.3, f"{int(total)}", ha="center", va="bottom", fontsize=9, fontweight="bold")
+    ax.set_ylabel("failed trials")
+    ax.set_title("Failed trials per condition (segments: subjects)")
+    ax.set_ylim(0, max(5.0, float(bottom.max()) * 1.15 + 1))
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def figure_metrics(rows: pd.DataFrame, analysis: Analysis, path: Path) -> Path:
+    """Fig. 4: the four metrics per condition with Tukey brackets."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    conditions = list(analysis.conditions)
+    fig, axes = plt.subplots(1, 4, figsize=(13, 3.6))
+    for ax, metric in zip(axes, METRIC_NAMES, strict=True):
+        wide = subject_means(rows, metric, conditions)
+        means = wide.mean(axis=0)
+        sems = wide.std(axis=0, ddof=1) / np.sqrt(wide.notna().sum(axis=0).clip(lower=1))
+        x = np.arange(len(conditions))
+        ax.bar(x, means.to_numpy(float), yerr=np.nan_to_num(sems.to_numpy(float)), color="#9ecae1",
+               edgecolor="#3182bd", capsize=4)  # fmt: skip
+        for j, c in enumerate(conditions):
+            vals = wide[c].dropna().to_numpy(float)
+            ax.scatter(np.full(len(vals), j) + np.linspace(-0.15, 0.15, max(len(vals), 1))[: len(vals)], vals,
+                       s=8, color="k", alpha=0.6, zorder=3)  # fmt: skip
+        name, unit = _LABELS[metric]
+        res = analysis.anovas.get(metric)
+        title = name
+        if res is not None:
+            title += f"\nF({res.df_num:g},{res.df_den:g})={res.f:.2f}, p={res.p:.3g}"
+            top = float(np.nanmax(wide.to_numpy(float))) if wide.notna().any().any() else 1.0
+            level = 0
+            for pair in res.tukey:
+                if not pair.significant:
+                    continue
+                level += 1
+                xa, xb = conditions.index(pair.a), conditions.index(pair.b)
+                y = top * (1.0 + 0.08 * level)
+                ax.plot([xa, xa, xb, xb], [y * 0.98, y, y, y * 0.98], color="k", lw=1)
+                ax.text((xa + xb) / 2, y, "*", ha="center", va="bottom")
+            ax.set_ylim(0, top * (1.15 + 0.08 * level) if top > 0 else 1.0)
+        ax.set_title(title, fontsize=9)
+        ax.set_xticks(x, conditions)
+        ax.set_ylabel(f"{name} ({unit})")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def _fmt(v: float, digits: int = 3) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "n/a"
+    return f"{v:.{digits}g}"
+
+
+def write_report(
+    rows: Sequence[Mapping[str, Any]] | pd.DataFrame,
+    conditions: Sequence[str],
+    out_dir: str | Path,
+    *,
+    title: str = "Simulated user study",
+    setup: Mapping[str, Any] | None = None,
+    calibration: str = "",
+    extra_sections: Sequence[tuple[str, str]] = (),
+) -> Path:
+    """Write ``report.md`` and the figures into ``out_dir``; returns the report's path."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    df = rows.copy() if isinstance(rows, pd.DataFrame) else pd.DataFrame(list(rows))
+    conds = list(conditions)
+    analysis = analyse(df, conds)
+    figure_failures(df, conds, out / "fig3_failures.png")
+    figure_metrics(df, analysis, out / "fig4_metrics.png")
+    n_subjects = int(df["subject"].nunique())
+    lines: list[str] = [f"# {title}", ""]
+    if setup:
+        lines += ["## Setup", ""]
+        lines += [f"- **{k}**: {v}" for k, v in setup.items()]
+        lines.append("")
+    if calibration:
+        lines += ["## Pilot model and calibration", "", calibration.strip(), ""]
+    lines += ["## Failures (Fig. 3)", "", "![failures](fig3_failures.png)", ""]
+    lines += ["| condition | trials | failures (this run) | failures (paper, of 96) | timeouts |",
+              "|---|---|---|---|---|"]  # fmt: skip
+    for c in conds:
+        sub = df[df["condition"] == c]
+        paper = PAPER["failures"].get(c, "")
+        lines.append(
+            f"| {c} | {len(sub)} | {int(sub['failed'].astype(bool).sum())} | {paper} | "
+            f"{int((sub['outcome'] == 'timeout').sum())} |"
+        )
+    lines += ["", "Poisson regression, failures ~ condition + subject (fixed effect), offset log(trials); "
+              f"{analysis.poisson.subjects_used} subject(s) with at least one failure used.", ""]  # fmt: skip
+    lines += ["| rate ratio | this run | 95 % CI | p | paper | paper 95 % CI | paper p |",
+              "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for (a, b), (pr, lo, hi, pp) in PAPER["rate_ratios"].items():
+        rr = analysis.poisson.get(a, b)
+        if rr is None:
+            inv = analysis.poisson.get(b, a)
+            if inv is not None and inv.ratio > 0:
+                rr_txt = f"{1 / inv.ratio:.3g}"
+                ci = f"{1 / inv.ci_high:.3g}-{1 / inv.ci_low:.3g}" if inv.ci_low > 0 else "n/a"
+                p_txt = _fmt(inv.p)
+            else:
+                rr_txt, ci, p_txt = "n/a", "n/a", "n/a"
+        else:
+            ci = f"{rr.ci_low:.3g}-{rr.ci_high:.3g}" if math.isfinite(rr.ci_low) else "n/a"
+            rr_txt, p_txt = f"{rr.ratio:.3g}", _fmt(rr.p)
+        lines.append(f"| {a} / {b} | {rr_txt} | {ci} | {p_txt} | {pr:.3g} | {lo:.3g}-{hi:.3g} | {pp} |")
+    lines += ["", "## Metrics of successful trials (Fig. 4)", "", "![metrics](fig4_metrics.png)", ""]
+    header = "| metric | " + " | ".join(f"{c} mean +- sem" for c in conds) + " | F (this run) | p | Tukey p<0.05 | paper F(2,22) | paper p | paper post-hoc |"  # noqa: E501
+    lines += [header, "|" + "---|" * (len(conds) + 6)]
+    for metric in METRIC_NAMES:
+        res = analysis.anovas.get(metric)
+        name, unit = _LABELS[metric]
+        pf, pp, ptxt = PAPER["anova"][metric]
+        if res is None:
+            cells = " | ".join("n/a" for _ in conds)
+            lines.append(f"| {name} ({unit}) | {cells} | n/a | n/a | n/a | {pf} | {pp} | {ptxt} |")
+            continue
+        cells = " | ".join(f"{res.means[c]:.3g} +- {res.sems[c]:.2g}" for c in conds)
+        sig = ", ".join(f"{t.a} vs {t.b} ({t.diff:+.3g})" for t in res.tukey if t.significant) or "none"
+        if not res.tukey:
+            sig = "not tested (ANOVA n.s.)"
+        lines.append(
+            f"| {name} ({unit}) | {cells} | F({res.df_num:g},{res.df_den:g}) = {res.f:.3g} | {_fmt(res.p)} | {sig} | "
+            f"{pf} | {pp} | {ptxt} |"
+        )
+    lines += ["", "The paper gives the metric values only in its Fig. 4 (not as numbers), so only the"
+              " test statistics and post-hoc pattern can be compared.", ""]  # fmt: skip
+    extra = df.groupby("condition")[["mean_force_n", "max_force_n", "lapses", "contact_events"]].mean()
+    if not extra.empty:
+        lines += ["## Other per-trial means (all trials)", "",
+                  "| condition | mean force (N) | max force (N) | lapses | contact events |",
+                  "|---|---|---|---|---|"]  # fmt: skip
+        for c in conds:
+            if c in extra.index:
+                e = extra.loc[c]
+                lines.append(f"| {c} | {e['mean_force_n']:.3g} | {e['max_force_n']:.3g} | {e['lapses']:.3g} | "
+                             f"{e['contact_events']:.3g} |")  # fmt: skip
+        lines.append("")
+    for heading, body in extra_sections:
+        lines += [f"## {heading}", "", body.strip(), ""]
+    notes = list(analysis.notes)
+    notes.append(f"{n_subjects} subject(s), {len(df)} trial(s); the table of trials is trials.csv.")
+    notes.append("NASA-TLX: the simulated study invents no workload scores (sim/tlx.py is for real studies).")
+    lines += ["## Notes", "", *[f"- {n}" for n in notes], ""]
+    path = out / "report.md"
+    path.write_text("\n".join(lines))
+    return path

@@ -1,0 +1,156 @@
+"""``haptic-cbf study``: run the paper's user study with simulated pilots.
+
+Writes ``trials.csv`` (one row per trial), ``subjects.csv`` (pilot parameters and
+condition orders), ``report.md`` and the figures into ``--out``. Not (yet) available:
+running trials through the full MAVLink path (emulator + service), which needs the
+service (``companion.service``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tomllib
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from companion.errors import ConfigError
+from companion.feedback import Condition
+from companion.params import CoreParams
+
+__all__ = ["calibration_text", "register", "run"]
+
+
+def register(subparsers: Any) -> None:
+    """Add the ``study`` subcommand to the ``haptic-cbf`` parser."""
+    p = subparsers.add_parser(
+        "study",
+        help="run the paper's user study with simulated pilots (statistics, figures, report)",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--subjects", type=int, default=12, help="number of simulated subjects (12)")
+    p.add_argument("--trials", type=int, default=8, help="trials per condition and subject (8)")
+    p.add_argument("--conditions", default="N,PRF,CBF", help="comma-separated conditions (N,PRF,CBF)")
+    p.add_argument("--map", default="paper_hallway", help="map name or TOML path (paper_hallway)")
+    p.add_argument("--seed", type=int, default=0, help="seed of subjects and trials (0)")
+    p.add_argument("--servo-hz", type=float, default=1000.0, help="control-law rate, Hz (1000, like the service)")
+    p.add_argument("--min-physics-hz", type=float, default=100.0,
+                   help="lowest stylus/vehicle integration rate, Hz (100)")  # fmt: skip
+    p.add_argument("--max-trial-s", type=float, default=150.0, help="trial time limit, s (150; 'timeout')")
+    p.add_argument("--executor", choices=("local", "serial", "ray"), default="local", help="where trials run")
+    p.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
+    p.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local Ray)")
+    p.add_argument("--params", type=Path, default=None, help="TOML with [cbf], [force], [teleop] core parameters")
+    p.add_argument("--cbf-p", type=float, default=None, help="CBF gain p (1/s)")
+    p.add_argument("--k-f", type=float, default=None, help="CBF force gain K_f (N per m/s^2)")
+    p.add_argument("--prf-d0", type=float, default=None, help="PRF boundary width d0 (m)")
+    p.add_argument("--prf-k", type=float, default=None, help="PRF gain K_PRF (N)")
+    p.add_argument("--prf-decel", type=float, default=None, help="PRF critical-region deceleration (m/s^2)")
+    p.add_argument("--pop", action="append", default=[], metavar="NAME=A,B[,..]",
+                   help="override a pilot-population distribution, e.g. v_pref=1.6,0.15")  # fmt: skip
+    p.add_argument("--out", type=Path, default=Path("study_out"), help="output directory (study_out)")
+    p.add_argument("--no-report", action="store_true", help="write the tables only")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--tlx-form", action="store_true", help="print a NASA-TLX form (for real studies) and exit")
+    p.set_defaults(func=run)
+
+
+def _params(args: argparse.Namespace) -> CoreParams:
+    base = CoreParams()
+    if args.params is not None:
+        with args.params.open("rb") as fh:
+            base = CoreParams.from_mapping(tomllib.load(fh), where=str(args.params))
+    cbf: dict[str, float] = {}
+    force: dict[str, float] = {}
+    if args.cbf_p is not None:
+        cbf["p"] = args.cbf_p
+    if args.k_f is not None:
+        force["k_f"] = args.k_f
+    if args.prf_d0 is not None:
+        force["prf_d0_m"] = args.prf_d0
+    if args.prf_k is not None:
+        force["prf_k"] = args.prf_k
+    if args.prf_decel is not None:
+        force["prf_max_decel"] = args.prf_decel
+    updates: dict[str, dict[str, float]] = {}
+    if cbf:
+        updates["cbf"] = cbf
+    if force:
+        updates["force"] = force
+    return base.with_updates(**updates) if updates else base
+
+
+def calibration_text(population: Any) -> str:
+    """The calibration paragraph of the report, with the population used."""
+    from sim import pilot
+
+    doc = pilot.__doc__ or ""
+    start = doc.find("Calibration (")
+    para = doc[start:].strip() if start >= 0 else ""
+    dist = "\n".join(f"  - `{k}`: {v}" for k, v in asdict(population).items())
+    return (
+        "The pilot model and the source of each parameter are documented in `sim/pilot.py`; its "
+        "calibration note:\n\n```text\n" + para + "\n```\n\n"
+        "Population used (lognormal: median, sigma of log; normal: mean, sd, lo, hi; uniform: lo, hi):\n\n"
+        + dist
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the study and write tables, figures and the report; returns the exit code."""
+    if args.tlx_form:
+        from sim.tlx import form_markdown
+
+        sys.stdout.write(form_markdown())
+        return 0
+    from sim.pilot import Population
+    from sim.report import write_report
+    from sim.study import StudyConfig, make_executor, run_study
+
+    try:
+        conditions = tuple(Condition(c.strip().upper()) for c in args.conditions.split(",") if c.strip())
+    except ValueError as exc:
+        raise ConfigError(f"--conditions: {exc} (choose from N, PRF, CBF)") from None
+    population = Population()
+    for item in args.pop:
+        name, _, values = item.partition("=")
+        try:
+            population = population.with_updates(**{name.strip(): tuple(float(v) for v in values.split(","))})
+        except ValueError as exc:
+            raise ConfigError(f"--pop {item!r}: {exc}") from None
+    try:
+        config = StudyConfig(
+            subjects=args.subjects, trials=args.trials, conditions=conditions, map_name=args.map,
+            params=_params(args), servo_hz=args.servo_hz, seed=args.seed, population=population,
+            max_trial_s=args.max_trial_s, min_physics_hz=args.min_physics_hz,
+        )  # fmt: skip
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    executor = make_executor(args.executor, args.workers, args.ray_address)
+    try:
+        result = run_study(config, executor, progress=not args.no_progress)
+    finally:
+        executor.close()
+    out: Path = args.out
+    result.to_csv(out / "trials.csv")
+    result.subjects_csv(out / "subjects.csv")
+    fails = result.failures()
+    print(f"study: {len(result.rows)} trials in {result.wall_s:.1f} s on {result.workers} worker(s); "
+          f"failures {fails}; tables in {out}")  # fmt: skip
+    if not args.no_report:
+        setup = {
+            "subjects x trials": f"{config.subjects} x {config.trials} per condition",
+            "conditions": ", ".join(c.value for c in conditions),
+            "map": config.map_name,
+            "servo rate": f"{config.servo_hz:g} Hz (physics >= {config.min_physics_hz:g} Hz)",
+            "seed": config.seed,
+            "core params": str(asdict(config.params)),
+            "wall time": f"{result.wall_s:.1f} s on {result.workers} worker(s)",
+            "orders": "; ".join(f"S{i + 1}: {'-'.join(o)}" for i, o in enumerate(result.orders)),
+        }
+        report = write_report(result.rows, [c.value for c in conditions], out, setup=setup,
+                              calibration=calibration_text(population))  # fmt: skip
+        print(f"study: report {report}")
+    return 0

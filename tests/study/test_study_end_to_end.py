@@ -1,0 +1,105 @@
+"""A small study (2 subjects x 2 trials x 3 conditions) end to end: CLI, table, report."""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import pytest
+
+from companion.cli import main
+from companion.feedback import Condition
+from sim.study import (
+    SerialExecutor,
+    StudyConfig,
+    latin_square,
+    physics_substeps,
+    run_study,
+    run_trial,
+    trial_specs,
+)
+
+SERVO_HZ = 25.0  # the benchmark rate: fast enough for the test suite
+PHYSICS_HZ = 50.0
+
+
+def test_latin_square_is_balanced() -> None:
+    rows = latin_square(3)
+    assert len(rows) == 6 and all(sorted(r) == [0, 1, 2] for r in rows)
+    for pos in range(3):  # every condition in every position equally often
+        assert sorted(r[pos] for r in rows) == [0, 0, 1, 1, 2, 2]
+    pairs = [(r[i], r[i + 1]) for r in rows for i in range(2)]
+    assert len(set(pairs)) == 6  # every ordered pair follows once: first-order carry-over balance
+    even = latin_square(4)
+    assert len(even) == 4 and len({(r[i], r[i + 1]) for r in even for i in range(3)}) == 12
+
+
+def test_physics_substeps() -> None:
+    assert physics_substeps(1000.0) == 1
+    assert physics_substeps(25.0, 100.0) == 4
+    assert physics_substeps(20.0, 50.0) == 3
+
+
+def test_cli_small_study_writes_table_and_report(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    code = main(["study", "--subjects", "2", "--trials", "2", "--servo-hz", "25", "--min-physics-hz", "50",
+                 "--workers", "2", "--out", str(out), "--no-progress", "--seed", "3"])  # fmt: skip
+    assert code == 0
+    with (out / "trials.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 2 * 2 * 3
+    assert {r["condition"] for r in rows} == {"N", "PRF", "CBF"}
+    for r in rows:
+        assert r["outcome"] in ("success", "crash", "timeout")
+        assert float(r["t_trial"]) > 0 and float(r["d_total"]) > 0
+        if r["outcome"] == "success":
+            assert int(r["targets_reached"]) == 5
+        if r["condition"] == "N":
+            assert float(r["max_force_n"]) == 0.0
+    report = (out / "report.md").read_text()
+    assert "Fig. 3" in report and "F(2,22)" in report and "| CBF / N |" in report
+    for fig in ("fig3_failures.png", "fig4_metrics.png"):
+        data = (out / fig).read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+    assert (out / "subjects.csv").read_text().count("\n") == 3
+
+
+def test_trials_are_reproducible_and_force_moves_the_stylus() -> None:
+    cfg = StudyConfig(
+        subjects=1, trials=1, conditions=(Condition.CBF,), max_trial_s=20.0,
+        servo_hz=SERVO_HZ, min_physics_hz=PHYSICS_HZ,
+    )  # fmt: skip
+    spec = trial_specs(cfg)[0]
+    a, b = run_trial(spec), run_trial(spec)
+    assert a.row == b.row
+    assert a.row["mean_force_n"] > 0.0  # the CBF rendered a force on the hand
+
+
+def test_one_kilohertz_path_runs() -> None:
+    cfg = StudyConfig(subjects=1, trials=1, conditions=(Condition.PRF,), max_trial_s=3.0)
+    row = run_trial(trial_specs(cfg)[0]).row
+    assert row["servo_hz"] == 1000.0 and row["physics_hz"] == 1000.0
+    assert row["outcome"] == "timeout" and row["t_trial"] == pytest.approx(3.0, abs=0.01)
+    assert row["d_total"] > 0.5
+
+
+def test_executors_agree() -> None:
+    cfg = StudyConfig(
+        subjects=1, trials=1, conditions=(Condition.N, Condition.CBF), max_trial_s=8.0,
+        servo_hz=SERVO_HZ, min_physics_hz=PHYSICS_HZ,
+    )  # fmt: skip
+    serial = run_study(cfg, SerialExecutor(), progress=False)
+    local = run_study(cfg, progress=False)
+    assert serial.rows == local.rows
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        pytest.skip("ray is not installed (optional extra)")
+    from sim.study import RayExecutor
+
+    ex = RayExecutor(workers=2)
+    try:
+        remote = run_study(cfg, ex, progress=False)
+    finally:
+        ex.close()
+    assert remote.rows == serial.rows and remote.workers == 2
