@@ -183,11 +183,10 @@ def main(argv: list[str] | None = None) -> int:
 
     sizes = (10, 100, 1000, 10000) if not args.quick else (10, 100, 1000)
     per_size = max(5000, n // 10)
-    print(f"full step against map size ({per_size} states each):")
-    paper_p99 = fq99
+    print(f"full step against map size ({per_size} states each, the paper map first for the ratio):")
     size_rows = []
-    for count in sizes:
-        m = scatter_map(count, seed=2)
+    for count in (0, *sizes):
+        m = hallway if count == 0 else scatter_map(count, seed=2)
         fm = CBFFilter(m, core)
         st = random_states(m, per_size, seed=3, core=core)
         time_full_step(fm, st[:500], core)
@@ -197,9 +196,11 @@ def main(argv: list[str] | None = None) -> int:
         evaluated = np.median([len(fm.solve(*s).barriers) for s in st[:500]])
         s50, s99 = pct(t)
         size_rows.append((count, s50, s99))
-        print(f"  {count:6d} obstacles  p50 {s50:8.1f}  p99 {s99:8.1f}  median barriers evaluated {evaluated:.0f}")
-    p99_10k = size_rows[-1][2]
-    print(f"  p99 at {size_rows[-1][0]} / paper map p99 (QP states) {p99_10k / paper_p99:6.2f}   (<= 2)")
+        label = "paper_hallway" if count == 0 else f"{count:6d} obstacles"
+        print(f"  {label:16s}  p50 {s50:8.1f}  p99 {s99:8.1f}  median barriers evaluated {evaluated:.0f}")
+    paper_p99 = size_rows[0][2]
+    p99_big = size_rows[-1][2]
+    print(f"  p99 at {size_rows[-1][0]} obstacles / paper map p99 {p99_big / paper_p99:6.2f}   (<= 2)")
     return 0
 
 
