@@ -28,9 +28,15 @@ def register(subparsers: Any) -> None:
     demo.add_argument("--map", help="map name or path (default: the config's, paper_hallway)")
     demo.add_argument("--condition", choices=[c.value for c in Condition], help="force law (default CBF)")
     demo.add_argument("--mode", choices=[m.value for m in CommandMode], help="what is sent (default feedback)")
-    demo.add_argument("--rerun", action="append", default=[], metavar="SINK",
-                      help="telemetry sink: save FILE.rrd | spawn | serve | connect URL | off (repeatable)")
-    demo.add_argument("--flight-log", type=Path, help="write the 20 Hz flight log (CSV) here")
+    demo.add_argument(
+        "--rerun", action="append", nargs="+", metavar="SINK",
+        help="Rerun sink: spawn | connect [URL] | serve | save FILE.rrd | off (repeatable; default: save "
+        "haptic-cbf-demo/flight.rrd)",
+    )  # fmt: skip
+    demo.add_argument(
+        "--flight-log", type=Path, default=Path("haptic-cbf-demo/flight.csv"),
+        help="the 20 Hz flight log (CSV) (default haptic-cbf-demo/flight.csv)",
+    )  # fmt: skip
     demo.add_argument("--timeout", type=float, default=240.0, help="give up after this many seconds")
     demo.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
     demo.set_defaults(func=_demo)
@@ -57,7 +63,7 @@ def _run(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     if args.engage:
         config = replace(config, control=replace(config.control, auto_engage=True))
-    telemetry = _telemetry(config.telemetry, config, [])
+    telemetry = _telemetry(config.telemetry, None)
 
     async def main() -> int:
         stop = asyncio.Event()
@@ -71,20 +77,19 @@ def _run(args: argparse.Namespace) -> int:
     return asyncio.run(main())
 
 
-def _telemetry(table: dict[str, Any], config: Any, rerun: list[str], flight_log: Path | None = None) -> Any:
-    """The telemetry hub when companion.telemetry is available and asked for."""
-    try:
-        from companion.telemetry import TelemetryConfig, TelemetryHub
-    except ImportError:
+def _telemetry(table: dict[str, Any], rerun: list[list[str]] | None, flight_log: Path | None = None) -> Any:
+    """The service's telemetry (Rerun sinks and the flight log), or None when nothing is asked for."""
+    from companion.service.telemetry_bridge import ServiceTelemetry
+    from companion.telemetry import TelemetryConfig, TelemetryHub
+
+    cfg = TelemetryConfig.from_mapping(table).with_rerun_args(rerun)
+    if not cfg.rerun_enabled and not cfg.flight_log and flight_log is None:
         return None
-    data = dict(table)
-    if rerun:
-        data["rerun"] = rerun
     if flight_log is not None:
-        data["flight_log"] = str(flight_log)
-    if not data:
-        return None
-    return TelemetryHub(TelemetryConfig.from_mapping(data))
+        flight_log.parent.mkdir(parents=True, exist_ok=True)
+    if cfg.save:
+        Path(cfg.save).expanduser().parent.mkdir(parents=True, exist_ok=True)
+    return ServiceTelemetry(TelemetryHub(cfg, flight_log=flight_log))
 
 
 def _demo(args: argparse.Namespace) -> int:
@@ -99,11 +104,20 @@ def _demo(args: argparse.Namespace) -> int:
     if args.mode:
         control = replace(control, mode=CommandMode(args.mode))
     config = replace(config, control=replace(control, auto_engage=True), map=args.map or config.map)
-    telemetry = _telemetry(config.telemetry, config, args.rerun, args.flight_log)
+    rerun = args.rerun if args.rerun is not None else [["save", "haptic-cbf-demo/flight.rrd"]]
+    telemetry = _telemetry(config.telemetry, rerun, args.flight_log)
     control = config.control
     print(f"haptic-cbf demo: {config.map}, condition {control.condition.value}, mode {control.mode.value}")
     print("starting the emulator, the simulated Touch and pilot, and the service on 127.0.0.1 ...", flush=True)
     result = asyncio.run(run_demo(config, timeout_s=args.timeout, telemetry=telemetry))
     print(result.summary())
+    if telemetry is not None:
+        stats = telemetry.stats
+        hub = telemetry.hub
+        where = [str(p) for p in (hub.flight_log_path,) if p is not None]
+        if hub.config.save:
+            where.append(str(hub.config.save))
+        wrote = ", ".join(where) or "-"
+        print(f"telemetry           {stats.published} records, {stats.dropped} dropped; wrote {wrote}")
     ok = len(result.targets_reached) == result.targets_total and not result.crashed
     return 0 if ok and result.report.exit_code == 0 else 1

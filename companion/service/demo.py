@@ -11,6 +11,8 @@ from __future__ import annotations
 import asyncio
 import math
 import socket
+import subprocess
+import sys
 import time
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -98,9 +100,6 @@ async def run_demo(
     process = None
     emulator: Any = None
     if emulator_process:
-        import subprocess
-        import sys
-
         process = subprocess.Popen(
             [sys.executable, "-m", "sim.cli", "emulator", "--map", str(m.source), "--fixed-altitude",
              "--listen", f"udp://127.0.0.1:{port}"],
