@@ -54,6 +54,11 @@ def register(subparsers: Any) -> None:
     p.add_argument("--no-report", action="store_true", help="write the tables only")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--tlx-form", action="store_true", help="print a NASA-TLX form (for real studies) and exit")
+    p.add_argument(
+        "--live-trial", metavar="N", type=int, default=None,
+        help="fly trial N of the protocol (0-based) both in-process and through the full MAVLink path "
+        "(emulator + service on loopback, real time) and compare the two paths; then exit",
+    )  # fmt: skip
     p.set_defaults(func=run)
 
 
@@ -98,6 +103,32 @@ def calibration_text(population: Any) -> str:
     )
 
 
+def _live(config: object, index: int) -> int:
+    """One trial in-process and live; print both and how far their paths are apart."""
+    from dataclasses import replace
+
+    from sim.live_trial import compare_paths, run_live_trial
+    from sim.study import StudyConfig, run_trial, trial_specs
+
+    assert isinstance(config, StudyConfig)
+    specs = trial_specs(replace(config, keep_trajectories=True))
+    if not 0 <= index < len(specs):
+        raise ConfigError(f"--live-trial: trial {index} does not exist (0..{len(specs) - 1})")
+    spec = specs[index]
+    print(f"trial {index}: subject {spec.subject}, condition {spec.condition.value}, trial {spec.trial}")
+    in_process = run_trial(spec)
+    print(f"in-process: {in_process.row['outcome']}, {in_process.row['targets_reached']} targets")
+    live = run_live_trial(spec)
+    print(f"live (MAVLink): {'crash' if live.crashed else 'no crash'}, {live.reached} targets")
+    assert in_process.trajectory is not None
+    c = compare_paths(in_process.trajectory.position, live.positions)
+    print(
+        f"paths: mean distance {c.mean_m:.3f} m, max {c.max_m:.3f} m "
+        f"(lengths {c.length_in_process_m:.1f} m in-process, {c.length_live_m:.1f} m live)"
+    )
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the study and write tables, figures and the report; returns the exit code."""
     if args.tlx_form:
@@ -128,6 +159,8 @@ def run(args: argparse.Namespace) -> int:
         )  # fmt: skip
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
+    if args.live_trial is not None:
+        return _live(config, args.live_trial)
     executor = make_executor(args.executor, args.workers, args.ray_address)
     try:
         result = run_study(config, executor, progress=not args.no_progress)

@@ -1,0 +1,28 @@
+"""The in-process study and the live system (emulator + service over MAVLink) agree.
+
+Same subject, condition and seed: the pilot model, its noise and the control law are the
+same; the live path adds MAVSDK, UDP, 50 Hz setpoints and telemetry latency. Stated
+tolerance: the two paths lie within 0.1 m of each other on average and 1 m at worst,
+and reach the same targets. (Seen here: 0.01 m mean, 0.64 m max at the hallway's turns.)
+"""
+
+from __future__ import annotations
+
+from companion.feedback import Condition
+from sim.live_trial import compare_paths, run_live_trial
+from sim.study import StudyConfig, run_trial, trial_specs
+
+
+def test_live_trial_follows_the_in_process_path() -> None:
+    spec = trial_specs(StudyConfig(subjects=2, trials=1, conditions=(Condition.CBF,), keep_trajectories=True))[0]
+    in_process = run_trial(spec)
+    live = run_live_trial(spec, timeout_s=150.0)
+    assert in_process.trajectory is not None
+    comparison = compare_paths(in_process.trajectory.position, live.positions)
+    print(comparison)
+    assert in_process.row["outcome"] == "success"
+    assert live.reached == in_process.row["targets_reached"] == 5
+    assert not live.crashed
+    assert comparison.mean_m < 0.1
+    assert comparison.max_m < 1.0
+    assert abs(comparison.length_live_m - comparison.length_in_process_m) < 0.1 * comparison.length_in_process_m
