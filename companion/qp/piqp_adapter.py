@@ -2,7 +2,8 @@
 ``h_l <= G x <= h_u`` (a positional ``h`` would land in the lower bound), wants
 Fortran-ordered dense matrices, and must be given finite row bounds (rows whose both
 bounds are infinite are zeroed internally and can stall the solver), so one-sided rows
-get ``h_u = +inf`` only. Its default termination looks at primal and dual residuals
+get ``h_u = +inf`` only. ``result.x`` and ``result.z_l`` are views of piqp's buffers that
+the next solve overwrites, so they are copied out. Its default termination looks at primal and dual residuals
 only; without ``check_duality_gap`` it stops with complementarity unconverged and a
 solution ~1e-5 off along nearly tangent rows, so the gap check is switched on here.
 """
@@ -63,7 +64,8 @@ class PiqpDense:
         solver = self._solver
         solver.update(c=q, G=G, h_l=h)
         status = solver.solve()
-        return status == piqp.PIQP_SOLVED, solver.result.x
+        # result.x is a view of piqp's own buffer, overwritten by the next solve: copy it
+        return status == piqp.PIQP_SOLVED, solver.result.x.copy()
 
     def solve(
         self,
@@ -90,7 +92,7 @@ class PiqpDense:
         status = solver.solve()
         result = solver.result
         found = status == piqp.PIQP_SOLVED
-        return found, _STATUS_NAMES.get(status, str(status)), result.x, result.z_l, int(result.info.iter)
+        return found, _STATUS_NAMES.get(status, str(status)), result.x.copy(), result.z_l.copy(), int(result.info.iter)
 
 
 def solve(problem: Problem) -> Solution:

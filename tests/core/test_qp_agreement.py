@@ -84,3 +84,14 @@ def test_problem_validation_rejects_bad_shapes_and_nan() -> None:
         Problem(np.eye(2), np.array([0.0, np.nan]))
     with pytest.raises(ValueError, match="columns"):
         Problem(np.eye(2), np.zeros(2), np.ones((1, 3)), np.ones(1))
+
+
+def test_results_stay_valid_after_later_solves(hallway) -> None:
+    """piqp reuses its solution buffer; a FilterResult must not change under the caller."""
+    f = CBFFilter(hallway)
+    pos, vel = np.array([5.0, 0.5]), np.array([0.0, -0.5])
+    first = f.solve(pos, vel, np.array([0.0, -10.0]))
+    kept = first.u.copy()
+    for push in (-3.0, -6.0, -9.0):
+        f.solve(pos, vel, np.array([1.0, push]))
+    np.testing.assert_array_equal(first.u, kept)
