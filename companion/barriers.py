@@ -53,6 +53,7 @@ __all__ = [
     "circle_barrier",
     "evaluate_barrier",
     "rectangle_barrier",
+    "rectangle_zero_set",
     "wall_barrier",
 ]
 
@@ -258,3 +259,25 @@ def add_violated_rows(rows: np.ndarray, x0: float, x1: float, in_set: np.ndarray
             in_set[j] = True
             added += 1
     return added
+
+
+def rectangle_zero_set(
+    center: tuple[float, float], size: tuple[float, float], yaw: float, r_e: float, rays: int = 240
+) -> np.ndarray:
+    """Points (rays + 1, 2) in the map frame on the super-ellipse's zero level set (b = 0),
+    found by bisection along rays from the box centre (for drawing; closed: last = first)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    hl, hw = size[0] / 2, size[1] / 2
+    out = np.empty((rays + 1, 2))
+    for k, theta in enumerate(np.linspace(0.0, 2.0 * math.pi, rays + 1)):
+        dx, dy = math.cos(theta), math.sin(theta)
+        lo, hi = 0.0, 2.0 * math.hypot(hl + r_e, hw + r_e)
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            if rectangle_barrier(mid * dx, mid * dy, 0.0, 0.0, 1.0, 0.0, hl, hw, r_e)[0] < 0.0:
+                lo = mid
+            else:
+                hi = mid
+        x, y = hi * dx, hi * dy
+        out[k] = (center[0] + c * x - s * y, center[1] + s * x + c * y)
+    return out

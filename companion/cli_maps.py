@@ -7,8 +7,6 @@ import math
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from companion.maps import Map, available_maps, load_map
 
 
@@ -59,7 +57,7 @@ def draw_map(m: Map, out: Path) -> None:
     from matplotlib.patches import Circle as CirclePatch
     from matplotlib.patches import Polygon
 
-    from companion.barriers import rectangle_barrier
+    from companion.barriers import rectangle_zero_set
 
     fig, ax = plt.subplots(figsize=(8, 8))
     r = m.vehicle_radius_m
@@ -87,20 +85,8 @@ def draw_map(m: Map, out: Path) -> None:
         pts = [(rect.center[1] + s * x + c * y, rect.center[0] + c * x - s * y) for x, y in corners]
         ax.add_patch(Polygon(pts, closed=True, facecolor="0.6", edgecolor="black", linewidth=0.5))
         if not many:
-            # zero level set of the super-ellipse barrier, traced along rays in the box frame
-            a1, a2 = hl + r, hw + r
-            outline = []
-            for theta in np.linspace(0, 2 * math.pi, 240):
-                d = (math.cos(theta), math.sin(theta))
-                lo, hi = 0.0, 2.0 * math.hypot(a1, a2)
-                for _ in range(40):
-                    mid = 0.5 * (lo + hi)
-                    if rectangle_barrier(mid * d[0], mid * d[1], 0.0, 0.0, 1.0, 0.0, hl, hw, r)[0] < 0:
-                        lo = mid
-                    else:
-                        hi = mid
-                x, y = hi * d[0], hi * d[1]
-                outline.append((rect.center[1] + s * x + c * y, rect.center[0] + c * x - s * y))
+            zero_set = rectangle_zero_set(rect.center, rect.size, rect.yaw, r)
+            outline = [(east, north) for north, east in zero_set]
             ax.add_patch(Polygon(outline, closed=True, fill=False, edgecolor="tab:red", linestyle="--", linewidth=1))
     for circle in m.circles:
         east, north = circle.center[1], circle.center[0]

@@ -542,25 +542,12 @@ def _circle_strip(center: tuple[float, float], radius: float, z: float, k: int =
 def _superellipse_strip(
     center: tuple[float, float], size: tuple[float, float], yaw: float, r: float, z: float, rays: int = 120
 ) -> np.ndarray:
-    """Zero level set of :func:`companion.barriers.rectangle_barrier`, traced along rays in
-    the box frame (as ``haptic-cbf maps show`` draws it)."""
-    from companion.barriers import rectangle_barrier
+    """Zero level set of :func:`companion.barriers.rectangle_barrier` at height ``z`` (as
+    ``haptic-cbf maps show`` draws it)."""
+    from companion.barriers import rectangle_zero_set
 
-    c, s = math.cos(yaw), math.sin(yaw)
-    hl, hw = size[0] / 2, size[1] / 2
-    out = []
-    for theta in np.linspace(0, 2 * math.pi, rays + 1):
-        d = (math.cos(theta), math.sin(theta))
-        lo, hi = 0.0, 2.0 * math.hypot(hl + r, hw + r)
-        for _ in range(30):
-            mid = 0.5 * (lo + hi)
-            if rectangle_barrier(mid * d[0], mid * d[1], 0.0, 0.0, 1.0, 0.0, hl, hw, r)[0] < 0:
-                lo = mid
-            else:
-                hi = mid
-        x, y = hi * d[0], hi * d[1]
-        out.append((center[0] + c * x - s * y, center[1] + s * x + c * y, z))
-    return np.array(out)
+    points = rectangle_zero_set(center, size, yaw, r, rays)
+    return np.column_stack((points, np.full(len(points), z)))
 
 
 def _wall_segment(normal: tuple[float, float], offset: float, b: Any, z: float) -> np.ndarray:
