@@ -31,6 +31,7 @@ from companion.controller import ControlOutput, Engagement, TeleopController, Ve
 from companion.service.config import ControlConfig, SafetyConfig
 from companion.service.sdnotify import Notifier
 from companion.service.state import CommandBox, LinkStatus, SetpointCommand, VehicleBox
+from drivers.errors import DeviceConnectionError, DeviceError, DeviceTimeoutError, ProtocolError
 
 __all__ = ["ServoLoop", "ServoStats", "TickRecord"]
 
@@ -195,8 +196,6 @@ class ServoLoop:
 
     def tick(self) -> TickRecord:
         """One servo period (public for lockstep tests)."""
-        from drivers.errors import DeviceConnectionError, DeviceError, DeviceTimeoutError, ProtocolError
-
         now = self.clock()
         period = now - self._last_tick if math.isfinite(self._last_tick) else self.period
         fault: str | None = None
