@@ -95,6 +95,17 @@ class TeleopController:
         radius = self.params.vehicle_radius_m or map.vehicle_radius_m
         self.prf = PRFField(MapGeometry.from_map(map), radius, self.params.force)
 
+    def warm_up(self) -> None:
+        """Compile the numba kernels and set up solvers now (seconds on a fresh install),
+        so the first real tick of a time-critical loop does not pay for it."""
+        from companion.barriers import add_violated_rows
+
+        start = np.array((self.map.start.north, self.map.start.east))
+        self.filter.solve(start, np.zeros(2), np.zeros(2))
+        self.filter.solve(start, np.zeros(2), np.array((0.0, -100.0)))  # a constrained solve
+        add_violated_rows(np.zeros((4, 1)), 0.0, 0.0, np.zeros(1, dtype=np.bool_), 0.0)
+        self.prf.force(start, np.zeros(2))
+
     def step(
         self, stylus_device: np.ndarray, ccw_pressed: bool, cw_pressed: bool, vehicle: VehicleSample
     ) -> ControlOutput:

@@ -174,6 +174,7 @@ class Service:
             await self.link.connect(self.vehicle_box)
             self.link_status.autopilot = self.link.autopilot
             self._event("info", f"connected to {self.link.autopilot} at {self.config.vehicle.url}")
+            self.controller.warm_up()  # JIT compile before the 1 kHz thread needs it
             self.servo = ServoLoop(
                 self._device, self.controller, self.vehicle_box, self.command_box, self.link_status,
                 self.config.control, self.config.safety, notifier=self.notifier,
