@@ -67,6 +67,39 @@ def time_full_step(f: CBFFilter, states: list, core: CoreParams) -> tuple[list[i
     return times, needed_qp
 
 
+class _Replay:
+    """Stands in for one bound piqp instance: hands back recorded answers in order."""
+
+    def __init__(self, answers: list[np.ndarray]) -> None:
+        self._answers = iter(answers)
+
+    def solve_bound(self) -> np.ndarray:
+        return next(self._answers).copy()
+
+
+def replay_without_piqp(f: CBFFilter, states: list, core: CoreParams) -> list[int]:
+    """Time full steps over ``states`` with the direct piqp solves replayed (see main)."""
+    recorded: dict[int, list[np.ndarray]] = {}
+    originals = list(f._direct)
+
+    class Recorder:
+        def __init__(self, qp: object, m: int) -> None:
+            self.qp, self.m = qp, m
+
+        def solve_bound(self) -> np.ndarray | None:
+            x = self.qp.solve_bound()  # type: ignore[attr-defined]
+            recorded.setdefault(self.m, []).append(x)
+            return x
+
+    f._direct = [None] + [Recorder(qp, m) for m, qp in enumerate(originals) if qp is not None]  # type: ignore[list-item]
+    for pos, vel, u_ref in states:
+        f.solve(pos, vel, u_ref)
+    f._direct = [None] + [_Replay(recorded.get(m, [])) for m in range(1, len(originals))]  # type: ignore[list-item]
+    times, _ = time_full_step(f, states, core)
+    f._direct = originals
+    return times
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--states", type=int, default=100_000)
@@ -88,47 +121,53 @@ def main(argv: list[str] | None = None) -> int:
     full_qp = [t for t, nd in zip(full, needed, strict=True) if nd]
 
     # The same QPs, prepared in advance: bare piqp update+solve, Gurobi, Clarabel.
+    # Bare piqp: one raw DenseSolver per row count with the filter's settings, called the
+    # cheapest way the binding allows (positional update, x read through a kept view), so
+    # the ratio measures everything the filter does around piqp, and nothing else.
     import piqp
+
+    from companion.qp.piqp_adapter import PiqpDense
 
     problems = []
     for pos, vel, u_ref in qp_states:
         prob, _ = f.problem(pos, vel, u_ref)
         problems.append((np.asfortranarray(prob.G), prob.h.copy(), prob.q.copy(), prob))
-    bare_solvers: dict[int, object] = {}
+    bare_solvers: dict[int, tuple[piqp.DenseSolver, np.ndarray]] = {}
+    for G, _h, _q, _ in problems:
+        if G.shape[0] not in bare_solvers:
+            configured = PiqpDense(np.eye(2), G.shape[0])  # same settings and setup as the filter's
+            solver = configured._solver
+            bare_solvers[G.shape[0]] = (solver, solver.result.x)
     bare = []
     for G, h, q, _ in problems:
-        solver = bare_solvers.get(G.shape[0])
-        if solver is None:
-            solver = piqp.DenseSolver()
-            s = solver.settings
-            s.compute_timings = False
-            s.check_duality_gap = True
-            s.eps_duality_gap_abs = 1e-12
-            s.eps_duality_gap_rel = 1e-12
-            solver.setup(np.asfortranarray(np.eye(2)), q, None, None, G, h, np.full(G.shape[0], np.inf), None, None)
-            bare_solvers[G.shape[0]] = solver
-    for G, h, q, _ in problems:
-        solver = bare_solvers[G.shape[0]]
+        solver, x_view = bare_solvers[G.shape[0]]
         t0 = time.perf_counter_ns()
-        solver.update(c=q, G=G, h_l=h)  # type: ignore[attr-defined]
-        solver.solve()  # type: ignore[attr-defined]
-        _ = solver.result.x  # type: ignore[attr-defined]
+        solver.update(None, q, None, None, G, h)
+        solver.solve()
+        _ = x_view[0]
         bare.append(time.perf_counter_ns() - t0)
 
     # Where the time goes in the full step (same states).
-    from companion.barriers import assemble_rows
+    from companion.barriers import fill_rows
 
     kernel = []
     settings = f._settings
     for pos, vel, u_ref in qp_states:
+        ids = f.barriers.all_ids
         t0 = time.perf_counter_ns()
-        assemble_rows(pos, vel, u_ref, settings, f._kinds, f._data, f.barriers.all_ids)
+        record = np.empty(6 * ids.shape[0])
+        fill_rows(pos, vel, u_ref, settings, f._kinds, f._data, ids, 0.0, record, f._stage)
         kernel.append(time.perf_counter_ns() - t0)
     force_t = []
     for _pos, vel, u_ref in qp_states[:20000]:
         t0 = time.perf_counter_ns()
         cbf_force(u_ref, vel, core.force)
         force_t.append(time.perf_counter_ns() - t0)
+
+    # The same full steps with piqp's update+solve replaced by a replay of its answers:
+    # what the step costs without the QP (caches stay warmer without piqp, so this is a
+    # lower bound of the non-QP share; full minus this is piqp's cost inside the step).
+    replay_t = replay_without_piqp(f, qp_states, core)
 
     gurobi_line = "gurobi: not installed (pip install '.[bench]')"
     gurobi_p50 = math.nan
@@ -172,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  full step, states with a QP  p50 {fq50:8.1f}  p99 {fq99:8.1f}")
     print(f"  bare piqp update+solve       p50 {b50:8.1f}  p99 {b99:8.1f}")
     print(f"    of which: barrier kernel p50 {pct(kernel)[0]:.1f}, force law p50 {pct(force_t)[0]:.1f}")
+    r50 = pct(replay_t)[0]
+    print(f"  full step with piqp replayed p50 {r50:8.1f}  -> piqp inside the step ~{fq50 - r50:.1f}, the rest {r50:.1f}")
     print(f"  {gurobi_line}")
     c50, c99 = pct(c_times)
     print(f"  clarabel one-shot QP         p50 {c50:8.1f}  p99 {c99:8.1f}  ({len(c_times)} QPs)")

@@ -52,6 +52,7 @@ __all__ = [
     "assemble_rows",
     "circle_barrier",
     "evaluate_barrier",
+    "fill_rows",
     "rectangle_barrier",
     "rectangle_zero_set",
     "wall_barrier",
@@ -171,7 +172,7 @@ def evaluate_barrier(
 
 
 @njit(cache=True)
-def assemble_rows(
+def fill_rows(
     position: np.ndarray,
     velocity: np.ndarray,
     u_ref: np.ndarray,
@@ -179,20 +180,30 @@ def assemble_rows(
     kinds: np.ndarray,
     data: np.ndarray,
     candidates: np.ndarray,
-) -> tuple[int, float, np.ndarray, np.ndarray]:
-    """Evaluate the candidate barriers and build the CBF rows that can bind (numba).
+    a_min: float,
+    record: np.ndarray,
+    stage: np.ndarray,
+) -> tuple[int, int, float]:
+    """Evaluate the candidate barriers and build the CBF rows that can bind, in place (numba).
 
-    ``settings`` = (p, cull_accel, r_e, a_bind_override or 0). Returns
-    ``(code, a_bind, rows, barriers)``:
+    The filter's hot path: it allocates nothing and returns only scalars (returning new
+    arrays from numba costs more than evaluating the barriers). ``settings`` = (p,
+    cull_accel, r_e); ``a_min`` raises the binding bound (0 normally). With n the number
+    of candidates, ``record`` (at least 6n floats) receives:
 
-    - ``code``: -1 if position, velocity or u_ref is not finite (nothing else is valid),
-      otherwise the number of rows u_ref violates (0: u_ref is the QP's solution); those
-      rows come first in ``rows``;
-    - ``a_bind`` = max(cull_accel, |u_ref|, override): rows with h <= -a_bind cannot
-      bind for any |u| <= a_bind, cannot change the solution, and are left out;
-    - ``rows`` (4, m): g_hat_x, g_hat_y, h, id of each normalised row g_hat.u >= h
-      (``rows[:2].T`` is the Fortran-ordered G that piqp wants, ``rows[2]`` is h);
-    - ``barriers`` (k, 2): value b and id of every candidate evaluated.
+    - ``record[:4m]``: the rows as a C-ordered (4, m) block: g_hat_x, g_hat_y, h, id of each
+      normalised row g_hat.u >= h (m/s^2), rows that u_ref violates first. Its first two
+      rows transposed are the Fortran-ordered G piqp wants, its third row is h;
+    - ``record[4n:6n]``: the (2, n) barrier table: value b and id of every candidate.
+
+    ``stage`` receives what piqp reads, at fixed places so the caller can keep views of it:
+    ``stage[0:2]`` = -u_ref (the QP's linear term) and, when m <= (len(stage) - 2) // 3,
+    ``stage[2:2+2m]`` = G as a Fortran-ordered (m, 2) block and ``stage[2+2m:2+3m]`` = h.
+    Returns ``(code, m, a_bind)``: code
+    is -1 if position, velocity or u_ref is not finite (nothing else is valid), otherwise
+    the number of rows u_ref violates (0: u_ref is the QP's solution);
+    ``a_bind`` = max(cull_accel, |u_ref|, a_min): rows with h <= -a_bind cannot bind for
+    any |u| <= a_bind, cannot change the solution, and are left out.
     """
     n = candidates.shape[0]
     px = position[0]
@@ -205,48 +216,71 @@ def assemble_rows(
         math.isfinite(px) and math.isfinite(py) and math.isfinite(vx)
         and math.isfinite(vy) and math.isfinite(ux) and math.isfinite(uy)
     ):  # fmt: skip
-        return -1, 0.0, np.empty((4, 0)), np.empty((0, 2))
+        return -1, 0, 0.0
+    stage[0] = -ux
+    stage[1] = -uy
     p = settings[0]
     r_e = settings[2]
-    a_bind = max(settings[1], math.hypot(ux, uy), settings[3])
-    tmp = np.empty((4, n))
-    violated = np.zeros(n, dtype=np.bool_)
-    barriers = np.empty((n, 2))
-    rows = 0
-    n_violated = 0
+    a_bind = max(settings[1], math.hypot(ux, uy), a_min)
+    # Pass 1: rows in blocks of stride n (gx | gy | h | id), table at 4n.
+    m = 0
     for k in range(n):
         i = candidates[k]
         b, gx, gy, hxx, hxy, hyy = evaluate_barrier(kinds[i], px, py, data[i], r_e)
-        barriers[k, 0] = b
-        barriers[k, 1] = i
+        record[4 * n + k] = b
+        record[5 * n + k] = i
         gn = math.hypot(gx, gy)
         if gn < 1e-300:
             continue
         vhv = hxx * vx * vx + 2.0 * hxy * vx * vy + hyy * vy * vy
         rhs = (-vhv - 2.0 * p * (gx * vx + gy * vy) - p * p * b) / gn
         if rhs > -a_bind:
-            tmp[0, rows] = gx / gn
-            tmp[1, rows] = gy / gn
-            tmp[2, rows] = rhs
-            tmp[3, rows] = i
-            if gx * ux + gy * uy < rhs * gn:
-                violated[rows] = True
-                n_violated += 1
-            rows += 1
-    out = np.empty((4, rows))
-    front = 0
-    back = n_violated
-    for j in range(rows):
-        col = front if violated[j] else back
-        out[0, col] = tmp[0, j]
-        out[1, col] = tmp[1, j]
-        out[2, col] = tmp[2, j]
-        out[3, col] = tmp[3, j]
-        if violated[j]:
-            front += 1
-        else:
-            back += 1
-    return n_violated, a_bind, out, barriers
+            record[m] = gx / gn
+            record[n + m] = gy / gn
+            record[2 * n + m] = rhs
+            record[3 * n + m] = i
+            m += 1
+    # Pass 2: violated rows to the front (swap columns).
+    violated = 0
+    for j in range(m):
+        if record[j] * ux + record[n + j] * uy < record[2 * n + j]:
+            if j != violated:
+                for blk in range(4):
+                    a = blk * n + j
+                    c = blk * n + violated
+                    record[a], record[c] = record[c], record[a]
+            violated += 1
+    # Pass 3: compact the blocks from stride n to stride m (destinations never pass sources).
+    if m < n:
+        for blk in range(1, 4):
+            for j in range(m):
+                record[blk * m + j] = record[blk * n + j]
+    if 3 * m + 2 <= stage.shape[0]:
+        for j in range(3 * m):
+            stage[2 + j] = record[j]
+    return violated, m, a_bind
+
+
+def assemble_rows(
+    position: np.ndarray,
+    velocity: np.ndarray,
+    u_ref: np.ndarray,
+    settings: np.ndarray,
+    kinds: np.ndarray,
+    data: np.ndarray,
+    candidates: np.ndarray,
+    a_min: float = 0.0,
+) -> tuple[int, float, np.ndarray, np.ndarray]:
+    """:func:`fill_rows` with its results as new arrays: ``(code, a_bind, rows, barriers)``,
+    rows (4, m) as in ``fill_rows``, barriers (k, 2): value and id of each candidate."""
+    n = candidates.shape[0]
+    record = np.empty(6 * n)
+    code, m, a_bind = fill_rows(
+        position, velocity, u_ref, settings, kinds, data, candidates, a_min, record, np.empty(2)
+    )
+    if code < 0:
+        return code, a_bind, np.empty((4, 0)), np.empty((0, 2))
+    return code, a_bind, record[: 4 * m].reshape(4, m).copy(), record[4 * n : 6 * n].reshape(2, n).T.copy()
 
 
 @njit(cache=True)

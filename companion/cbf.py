@@ -31,7 +31,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.barriers import KIND_CIRCLE, KIND_RECTANGLE, KIND_WALL, add_violated_rows, assemble_rows
+from companion.barriers import (
+    KIND_CIRCLE,
+    KIND_RECTANGLE,
+    KIND_WALL,
+    add_violated_rows,
+    assemble_rows,
+    fill_rows,
+)
 from companion.maps import Map
 from companion.params import CBFParams, CoreParams
 from companion.qp.piqp_adapter import PiqpDense
@@ -72,16 +79,31 @@ class FilterResult:
     whose row reached the QP (``G``, ``h``: those rows, G u >= h, unit normals);
     ``active``: ids whose row binds at ``u``; ``slack``: the shared slack (m/s^2) of a
     relaxed solve; ``solve_time_s``: wall time of the whole step (reporting only).
+    ``record`` is the kernel's output (see :func:`companion.barriers.fill_rows`), owned by
+    this result; ``rows`` and ``barrier_table`` are views of it.
     """
 
     u: np.ndarray
     u_ref: np.ndarray
     status: FilterStatus
-    rows: np.ndarray  #: (4, m): g_hat_x, g_hat_y, h, id of each QP row
-    barrier_table: np.ndarray  #: (k, 2): value, id of each evaluated barrier
+    record: np.ndarray  #: flat output of fill_rows: rows (4, m) first, table (2, k) at 4k
+    row_count: int  #: m, the rows that reached the QP
+    barrier_count: int  #: k, the barriers evaluated
     slack: float = 0.0
     solve_time_s: float = 0.0
     detail: str = ""
+
+    @property
+    def rows(self) -> np.ndarray:
+        """(4, m): g_hat_x, g_hat_y, h, id of each QP row."""
+        m = self.row_count
+        return self.record[: 4 * m].reshape(4, m)
+
+    @property
+    def barrier_table(self) -> np.ndarray:
+        """(k, 2): value, id of each evaluated barrier."""
+        k = self.barrier_count
+        return self.record[4 * k : 6 * k].reshape(2, k).T
 
     @property
     def G(self) -> np.ndarray:  # noqa: N802 - the QP's conventional name
@@ -107,21 +129,23 @@ class FilterResult:
     @property
     def barriers(self) -> np.ndarray:
         """Values of the evaluated barriers."""
-        return self.barrier_table[:, 0]
+        k = self.barrier_count
+        return self.record[4 * k : 5 * k]
 
     @property
     def barrier_ids(self) -> np.ndarray:
         """Ids of the evaluated barriers."""
-        return self.barrier_table[:, 1].astype(np.int64)
+        k = self.barrier_count
+        return self.record[5 * k : 6 * k].astype(np.int64)
 
     @property
     def min_barrier(self) -> float:
         """Smallest evaluated barrier value (inf if none was near)."""
-        return float(self.barrier_table[:, 0].min()) if self.barrier_table.shape[0] else math.inf
+        k = self.barrier_count
+        return float(self.record[4 * k : 5 * k].min()) if k else math.inf
 
 
-_EMPTY_ROWS = np.zeros((4, 0))
-_EMPTY_TABLE = np.zeros((0, 2))
+_EMPTY_RECORD = np.zeros(0)
 
 
 class BarrierSet:
@@ -202,10 +226,14 @@ class CBFFilter:
         self.radius_m = float(radius if radius is not None else map.vehicle_radius_m)
         self.barriers = BarrierSet(map, self.radius_m)
         self._r_e = self.radius_m + cbf.margin_m
-        self._settings = np.array((cbf.p, cbf.cull_accel, self._r_e, 0.0))
+        self._settings = np.array((cbf.p, cbf.cull_accel, self._r_e))
+        # The kernel's staging area: -u_ref, then G (Fortran (m, 2)) and h for m <= _DIRECT_ROWS;
+        # piqp copies them on update, so one buffer serves every tick.
+        self._stage = np.zeros(2 + 3 * _DIRECT_ROWS)
         self._kinds = self.barriers.kinds
         self._data = self.barriers.data
         self._exhaustive = self.barriers.exhaustive
+        self._all_ids = self.barriers.all_ids
         self._qp: dict[int, PiqpDense] = {}
         self._qp_slack: dict[int, PiqpDense] = {}
         self._eye = np.eye(2)
@@ -220,6 +248,16 @@ class CBFFilter:
             self._ub = np.array([lim, lim])
             self._lb3 = np.array([-lim, -lim, 0.0])
             self._ub3 = np.array([lim, lim, np.inf])
+        # Direct solves (no acceleration box, m <= _DIRECT_ROWS rows): one piqp instance per
+        # row count, bound to its fixed views of the staging area.
+        self._direct: list[PiqpDense | None] = [None]
+        if self._lb is None:
+            stage = self._stage
+            for m in range(1, min(_DIRECT_ROWS, len(self.barriers)) + 1):
+                qp = self._qp[m] = PiqpDense(self._eye, m)
+                qp.bind(stage[:2], stage[2 : 2 + 2 * m].reshape(2, m).T, stage[2 + 2 * m : 2 + 3 * m])
+                self._direct.append(qp)
+        self._direct_rows = len(self._direct) if self._lb is None else 0
 
     @property
     def names(self) -> list[str]:
@@ -229,10 +267,9 @@ class CBFFilter:
     def barrier_values(self, position: np.ndarray) -> np.ndarray:
         """Every barrier's value at ``position`` (m), indexed by id (no culling)."""
         pos = np.asarray(position, dtype=np.float64)
-        settings = self._settings.copy()
-        settings[3] = math.inf
         zero = np.zeros(2)
-        _, _, _, table = assemble_rows(pos, zero, zero, settings, self._kinds, self._data, self.barriers.all_ids)
+        ids = self.barriers.all_ids
+        _, _, _, table = assemble_rows(pos, zero, zero, self._settings, self._kinds, self._data, ids, math.inf)
         values: np.ndarray = table[:, 0]
         return values
 
@@ -254,13 +291,11 @@ class CBFFilter:
         With ``cull=False`` every barrier of the map gets a row (for independent checks).
         """
         position, velocity, u_ref = _as_vectors(position, velocity, u_ref)
-        settings = self._settings.copy()
         if cull:
-            ids = self._candidates(position, velocity, u_ref, 0.0)
+            ids, a_min = self._candidates(position, velocity, u_ref, 0.0), 0.0
         else:
-            ids = self.barriers.all_ids
-            settings[3] = math.inf
-        code, _, rows, _ = assemble_rows(position, velocity, u_ref, settings, self._kinds, self._data, ids)
+            ids, a_min = self.barriers.all_ids, math.inf
+        code, _, rows, _ = assemble_rows(position, velocity, u_ref, self._settings, self._kinds, self._data, ids, a_min)
         if code < 0:
             raise ValueError("position, velocity and u_ref must be finite")
         problem = Problem(self._eye, -u_ref[:2], rows[:2].T.copy(), rows[2].copy(), self._lb, self._ub)
@@ -270,13 +305,13 @@ class CBFFilter:
     def solve(self, position: np.ndarray, velocity: np.ndarray, u_ref: np.ndarray) -> FilterResult:
         """Safe acceleration (m/s^2) nearest ``u_ref`` for the state (m, m/s). Never raises.
 
-        This is the 1 kHz hot path: kept flat on purpose (each Python-level call or
-        attribute lookup here costs a measurable fraction of the QP itself).
+        This is the 1 kHz hot path: kept flat on purpose (each Python-level call, attribute
+        lookup or small numpy operation here costs a measurable fraction of the QP itself).
         """
-        t0 = time.perf_counter()
+        t0 = _perf_counter()
         if not (
-            type(position) is np.ndarray and type(velocity) is np.ndarray and type(u_ref) is np.ndarray
-            and position.dtype == _F64 and velocity.dtype == _F64 and u_ref.dtype == _F64
+            type(position) is _NDARRAY and type(velocity) is _NDARRAY and type(u_ref) is _NDARRAY
+            and position.dtype is _F64 and velocity.dtype is _F64 and u_ref.dtype is _F64
             and position.ndim == 1 and velocity.ndim == 1 and u_ref.ndim == 1
         ):  # fmt: skip
             try:
@@ -285,102 +320,103 @@ class CBFFilter:
                 return self._fallback(None, None, t0, f"bad input: {exc}")
         elif position.shape[0] < 2 or velocity.shape[0] < 2 or u_ref.shape[0] < 2:
             return self._fallback(None, None, t0, "bad input: vectors need 2 or 3 components")
-        settings = self._settings
-        settings[3] = 0.0
-        ids = self.barriers.all_ids if self._exhaustive else self._candidates(position, velocity, u_ref, 0.0)
-        violated, a_bind, rows, table = assemble_rows(
-            position, velocity, u_ref, settings, self._kinds, self._data, ids
+        ids = self._all_ids if self._exhaustive else self._candidates(position, velocity, u_ref, 0.0)
+        k = ids.shape[0]
+        record = _empty(6 * k)
+        violated, m, a_bind = fill_rows(
+            position, velocity, u_ref, self._settings, self._kinds, self._data, ids, 0.0, record, self._stage
         )
         if violated == 0 and self._lb is None:
             # u_ref satisfies every row: it is the QP's solution, no solve needed.
-            result = FilterResult(u_ref[:2], u_ref[:2], FilterStatus.UNCONSTRAINED, rows, table)
-        elif violated < 0:
+            ref = u_ref[:2]
+            return FilterResult(ref, ref, _UNCONSTRAINED, record, m, k, 0.0, _perf_counter() - t0)
+        if violated < 0:
             return self._fallback(velocity, u_ref, t0, "non-finite position, velocity or u_ref")
-        else:
-            result = self._solve_working_set(u_ref[:2], rows, violated, table, velocity)
-            u = result.u
-            norm_u = math.hypot(u[0], u[1])
-            if norm_u > a_bind and result.status is not FilterStatus.FALLBACK:
-                result = self._solve_widened(position, velocity, u_ref, norm_u)
-        result.solve_time_s = time.perf_counter() - t0
+        if 0 < m < self._direct_rows:  # the common case, inlined: one solve over all rows
+            x = self._direct[m].solve_bound()  # type: ignore[union-attr]
+            if x is not None:
+                x0, x1 = x.tolist()
+                if x0 * x0 + x1 * x1 <= a_bind * a_bind:
+                    return FilterResult(x, u_ref[:2], _OPTIMAL, record, m, k, 0.0, _perf_counter() - t0)
+                if math.isfinite(x0) and math.isfinite(x1):  # |u| beyond the culling bound
+                    result = self._solve_widened(position, velocity, u_ref, math.hypot(x0, x1))
+                    result.solve_time_s = _perf_counter() - t0
+                    return result
+        result = self._solve_working_set(u_ref, record, m, k, violated, velocity)
+        u = result.u
+        norm_u = math.hypot(u[0], u[1])
+        if norm_u > a_bind and result.status is not FilterStatus.FALLBACK:
+            result = self._solve_widened(position, velocity, u_ref, norm_u)
+        result.solve_time_s = _perf_counter() - t0
         return result
 
     def _solve_working_set(
-        self, ref: np.ndarray, rows: np.ndarray, violated: int, table: np.ndarray, velocity: np.ndarray
+        self, u_ref: np.ndarray, record: np.ndarray, m: int, k: int, violated: int, velocity: np.ndarray
     ) -> FilterResult:
         """Solve over the rows u_ref violates, add any row the answer violates, repeat.
 
         Exact: the final u satisfies every row and is optimal for a subset of them, hence
         for all. Usually one piqp solve of one or two rows.
         """
-        m = rows.shape[1]
-        if self._lb is None and m <= _DIRECT_ROWS:
-            qp = self._qp.get(m)
-            if qp is not None:  # the common case, inlined: one solve over all rows
-                found, x = qp.solve_rows(-ref, rows[:2].T, rows[2])
-                if found and math.isfinite(x[0]) and math.isfinite(x[1]):
-                    return FilterResult(x, ref, FilterStatus.OPTIMAL, rows, table)
-            return self._solve_rows(ref, rows, table, velocity)
-        if self._lb is not None or violated >= m:
-            return self._solve_rows(ref, rows, table, velocity)
+        ref = np.array(u_ref[:2], dtype=np.float64)
+        rows = record[: 4 * m].reshape(4, m)
+        if self._lb is not None or m <= _DIRECT_ROWS or violated >= m:
+            return self._solve_rows(ref, record, m, k, velocity)
         in_set = np.zeros(m, dtype=np.bool_)
         in_set[:violated] = True
-        subset = rows[:, :violated]
+        subset = np.ascontiguousarray(rows[:, :violated])
+        q = -ref
         for _ in range(m):
-            k = subset.shape[1]
-            qp = self._qp.get(k)
-            if qp is None:
-                qp = self._qp[k] = PiqpDense(self._eye, k)
-            found, x = qp.solve_rows(-ref, subset[:2].T, subset[2])
-            if not (found and math.isfinite(x[0]) and math.isfinite(x[1])):
-                return self._solve_rows(ref, rows, table, velocity)
+            qp = self._instance(subset.shape[1])
+            x = qp.solve_rows(q, subset[:2].T, subset[2])
+            if x is None or not (math.isfinite(x[0]) and math.isfinite(x[1])):
+                return self._solve_rows(ref, record, m, k, velocity)
             if add_violated_rows(rows, x[0], x[1], in_set, 1e-9) == 0:
-                return FilterResult(x, ref, FilterStatus.OPTIMAL, rows, table)
-            subset = rows[:, in_set]
-        return self._solve_rows(ref, rows, table, velocity)
+                return FilterResult(x, ref, FilterStatus.OPTIMAL, record, m, k)
+            subset = np.ascontiguousarray(rows[:, in_set])
+        return self._solve_rows(ref, record, m, k, velocity)
+
+    def _instance(self, m: int) -> PiqpDense:
+        qp = self._qp.get(m)
+        if qp is None:
+            qp = self._qp[m] = PiqpDense(self._eye, m)
+        return qp
 
     def _solve_widened(
         self, position: np.ndarray, velocity: np.ndarray, u_ref: np.ndarray, norm_u: float
     ) -> FilterResult:
         """Redo a step whose |u| exceeded the culling acceleration, with a wider reach."""
-        settings = self._settings
         for _ in range(3):
             a_min = 2.0 * norm_u
-            settings[3] = a_min
             ids = self._candidates(position, velocity, u_ref, a_min)
-            violated, a_bind, rows, table = assemble_rows(
-                position, velocity, u_ref, settings, self._kinds, self._data, ids
+            k = ids.shape[0]
+            record = np.empty(6 * k)
+            violated, m, a_bind = fill_rows(
+                position, velocity, u_ref, self._settings, self._kinds, self._data, ids, a_min, record, self._stage
             )
             if violated == 0 and self._within_bounds(u_ref):
-                result = FilterResult(u_ref[:2], u_ref[:2], FilterStatus.UNCONSTRAINED, rows, table)
+                result = FilterResult(u_ref[:2], u_ref[:2], FilterStatus.UNCONSTRAINED, record, m, k)
                 break
-            result = self._solve_working_set(u_ref[:2], rows, violated, table, velocity)
+            result = self._solve_working_set(u_ref, record, m, k, violated, velocity)
             norm_u = math.hypot(result.u[0], result.u[1])
             if norm_u <= a_bind or result.status is FilterStatus.FALLBACK:
                 break
-        settings[3] = 0.0
         return result
 
     def _within_bounds(self, u: np.ndarray) -> bool:
         lim = self.params.accel_limit
         return lim is None or (abs(u[0]) <= lim and abs(u[1]) <= lim)
 
-    def _solve_rows(self, u_ref: np.ndarray, rows: np.ndarray, table: np.ndarray, velocity: np.ndarray) -> FilterResult:
-        m = rows.shape[1]
+    def _solve_rows(self, u_ref: np.ndarray, record: np.ndarray, m: int, k: int, velocity: np.ndarray) -> FilterResult:
         if m == 0:  # only the acceleration box is active
-            return FilterResult(np.clip(u_ref, self._lb, self._ub), u_ref, FilterStatus.OPTIMAL, rows, table)
+            return FilterResult(np.clip(u_ref, self._lb, self._ub), u_ref, FilterStatus.OPTIMAL, record, m, k)
+        rows = record[: 4 * m].reshape(4, m)
         G = rows[:2].T
         h = rows[2]
-        qp = self._qp.get(m)
-        if qp is None:
-            qp = self._qp[m] = PiqpDense(self._eye, m)
-        if self._lb is None:
-            found, x = qp.solve_rows(-u_ref, G, h)
-            status = "solved" if found else "not solved"
-        else:
-            found, status, x, _, _ = qp.solve(-u_ref, G, h, self._lb, self._ub)
+        qp = self._instance(m)
+        found, status, x, _, _ = qp.solve(-u_ref, G, h, self._lb, self._ub)
         if found and math.isfinite(x[0]) and math.isfinite(x[1]):
-            return FilterResult(x, u_ref, FilterStatus.OPTIMAL, rows, table)
+            return FilterResult(x, u_ref, FilterStatus.OPTIMAL, record, m, k)
         # Infeasible or failed: least-violating command with one shared slack.
         qps = self._qp_slack.get(m)
         if qps is None:
@@ -392,7 +428,7 @@ class CBFFilter:
         if found2 and all(math.isfinite(v) for v in xs):
             slack = float(max(xs[2], 0.0))
             detail = f"primary QP {status}"
-            return FilterResult(xs[:2].copy(), u_ref, FilterStatus.RELAXED, rows, table, slack, 0.0, detail)
+            return FilterResult(xs[:2].copy(), u_ref, FilterStatus.RELAXED, record, m, k, slack, 0.0, detail)
         return self._fallback(velocity, u_ref, 0.0, f"QP {status}, slack QP {status2}")
 
     def _fallback(self, velocity: np.ndarray | None, u_ref: np.ndarray | None, t0: float, why: str) -> FilterResult:
@@ -408,11 +444,16 @@ class CBFFilter:
         ref = np.zeros(2)
         if u_ref is not None and math.isfinite(u_ref[0]) and math.isfinite(u_ref[1]):
             ref = np.array(u_ref[:2], dtype=float)
-        elapsed = time.perf_counter() - t0 if t0 else 0.0
-        return FilterResult(brake, ref, FilterStatus.FALLBACK, _EMPTY_ROWS, _EMPTY_TABLE, 0.0, elapsed, why)
+        elapsed = _perf_counter() - t0 if t0 else 0.0
+        return FilterResult(brake, ref, FilterStatus.FALLBACK, _EMPTY_RECORD, 0, 0, 0.0, elapsed, why)
 
 
 _F64 = np.dtype(np.float64)
+_NDARRAY = np.ndarray
+_UNCONSTRAINED = FilterStatus.UNCONSTRAINED
+_OPTIMAL = FilterStatus.OPTIMAL
+_empty = np.empty
+_perf_counter = time.perf_counter
 
 
 def _as_vectors(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:

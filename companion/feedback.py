@@ -58,6 +58,7 @@ class Force:
 
 
 _ZERO = np.zeros(2)
+_array = np.array
 
 
 def saturate(vector: np.ndarray, max_norm: float) -> tuple[np.ndarray, bool, float]:
@@ -71,18 +72,21 @@ def saturate(vector: np.ndarray, max_norm: float) -> tuple[np.ndarray, bool, flo
 
 
 def cbf_force(u_safe: np.ndarray, u_ref: np.ndarray, params: ForceParams) -> Force:
-    """F = K_f (u_safe - u_ref), saturated to ``params.max_force_n`` (N). Runs every servo tick."""
+    """F = K_f (u_safe - u_ref), saturated to ``params.max_force_n`` (N). Runs every servo tick,
+    so it works on Python floats (numpy scalar arithmetic costs several times more)."""
     k = params.k_f
-    fx = k * (u_safe[0] - u_ref[0])
-    fy = k * (u_safe[1] - u_ref[1])
+    s = u_safe.tolist()
+    r = u_ref.tolist()
+    fx = k * (s[0] - r[0])
+    fy = k * (s[1] - r[1])
     raw = math.hypot(fx, fy)
     limit = params.max_force_n
     if raw <= limit:
-        return Force(np.array((fx, fy)), False, raw, 0.0, "cbf")
+        return Force(_array((fx, fy)), False, raw, 0.0, "cbf")
     if not math.isfinite(raw):
         return Force(np.zeros(2), True, raw, 0.0, "cbf: non-finite")
     scale = limit / raw
-    return Force(np.array((fx * scale, fy * scale)), True, raw, 0.0, "cbf")
+    return Force(_array((fx * scale, fy * scale)), True, raw, 0.0, "cbf")
 
 
 def no_force() -> Force:

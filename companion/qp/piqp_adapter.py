@@ -3,7 +3,8 @@
 Fortran-ordered dense matrices, and must be given finite row bounds (rows whose both
 bounds are infinite are zeroed internally and can stall the solver), so one-sided rows
 get ``h_u = +inf`` only. ``result.x`` and ``result.z_l`` are views of piqp's buffers that
-the next solve overwrites, so they are copied out. Its default termination looks at primal and dual residuals
+the next solve overwrites, so they are copied out (the hot path keeps the x view from
+setup, after checking that it stays put). Its default termination looks at primal and dual residuals
 only; without ``check_duality_gap`` it stops with complementarity unconverged and a
 solution ~1e-5 off along nearly tangent rows, so the gap check is switched on here.
 """
@@ -28,6 +29,21 @@ _STATUS_NAMES = {
 }
 
 
+_SOLVED = piqp.PIQP_SOLVED
+
+
+def _stable_x_view(solver: piqp.DenseSolver) -> np.ndarray | None:
+    """piqp's ``result.x`` view if it keeps pointing at the same buffer across solves
+    (it does: the buffer is sized at setup), else None. Reading ``solver.result.x``
+    builds two Python wrappers (~1 us); the kept view is read in ~0.1 us."""
+    view = solver.result.x
+    solver.solve()
+    again = solver.result.x
+    if view.__array_interface__["data"][0] != again.__array_interface__["data"][0] or view.shape != again.shape:
+        return None
+    return np.asarray(view)
+
+
 def check_available() -> None:
     """piqp imports (it is a core dependency)."""
 
@@ -49,23 +65,46 @@ class PiqpDense:
         settings.check_duality_gap = True
         settings.eps_duality_gap_abs = 1e-12
         settings.eps_duality_gap_rel = 1e-12
+        # Ruiz equilibration buys nothing for these problems (P = I or diag, CBF rows with
+        # unit normals) and costs ~1.5 us per solve; answers agree with quadprog to 1e-9.
+        settings.preconditioner_iter = 0
         self._P = np.asfortranarray(P, dtype=float)
         self._G = np.zeros((self.m, self.n), order="F")
         self._h_u = np.full(self.m, np.inf)
         self._h_l = np.full(self.m, -1.0)
         self._x_l = np.full(self.n, -np.inf)
         self._x_u = np.full(self.n, np.inf)
-        self._solver.setup(
-            self._P, np.zeros(self.n), None, None, self._G, self._h_l, self._h_u, self._x_l, self._x_u
-        )
+        self._solver.setup(self._P, np.zeros(self.n), None, None, self._G, self._h_l, self._h_u, self._x_l, self._x_u)
+        self._x_view = _stable_x_view(self._solver)
+        self._bound = (np.zeros(self.n), self._G, np.full(self.m, -1.0))
 
-    def solve_rows(self, q: np.ndarray, G: np.ndarray, h: np.ndarray) -> tuple[bool, np.ndarray]:
-        """Hot path: update q and G x >= h (G Fortran-ordered, m x n) and solve: (found, x)."""
+    def solve_rows(self, q: np.ndarray, G: np.ndarray, h: np.ndarray) -> np.ndarray | None:
+        """Hot path: update q and G x >= h (G Fortran-ordered m x n, h contiguous) and
+        solve: x (a new array), or None unless piqp reports solved. The caller checks
+        that x is finite (it reads the two floats anyway)."""
         solver = self._solver
-        solver.update(c=q, G=G, h_l=h)
-        status = solver.solve()
-        # result.x is a view of piqp's own buffer, overwritten by the next solve: copy it
-        return status == piqp.PIQP_SOLVED, solver.result.x.copy()
+        solver.update(None, q, None, None, G, h)  # positional: pybind's keyword path costs ~1.5 us
+        if solver.solve() != _SOLVED:
+            return None
+        return self._x_view.copy() if self._x_view is not None else solver.result.x.copy()
+
+    def bind(self, q: np.ndarray, G: np.ndarray, h: np.ndarray) -> None:
+        """Keep views of the caller's buffers (q (n,), G Fortran-ordered (m, n), h (m,)) for
+        :meth:`solve_bound`; the caller rewrites them in place before each call."""
+        if q.shape != (self.n,) or G.shape != (self.m, self.n) or h.shape != (self.m,):
+            raise ValueError(f"bind: shapes {q.shape}, {G.shape}, {h.shape} do not fit n={self.n}, m={self.m}")
+        if not (G.flags.f_contiguous and h.flags.c_contiguous and q.flags.c_contiguous):
+            raise ValueError("bind: G must be Fortran-ordered, q and h contiguous (piqp would copy them)")
+        self._bound = (q, G, h)
+
+    def solve_bound(self) -> np.ndarray | None:
+        """:meth:`solve_rows` on the bound buffers (the 1 kHz path: no arguments to convert)."""
+        q, G, h = self._bound
+        solver = self._solver
+        solver.update(None, q, None, None, G, h)
+        if solver.solve() != _SOLVED:
+            return None
+        return self._x_view.copy() if self._x_view is not None else solver.result.x.copy()
 
     def solve(
         self,

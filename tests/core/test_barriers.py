@@ -161,3 +161,57 @@ def test_documented_super_ellipse_penetration_bound_holds_on_the_paper_hallway()
             ex = np.maximum(np.abs(np.array(d) * hi) - (hl, hw), 0.0)
             worst = min(worst, math.hypot(ex[0], ex[1]) - R_E)
         assert -0.085 * R_E <= worst < -0.05 * R_E, (rect.name, worst)
+
+
+def test_fill_rows_layout_matches_a_direct_evaluation(states) -> None:
+    """The in-place kernel: rows of every candidate that can bind, violated rows first,
+    compacted to stride m, the barrier table at 4n, and piqp's staging copy of G and h."""
+    from companion.barriers import evaluate_barrier, fill_rows
+    from companion.cbf import CBFFilter
+    from companion.maps import scatter_map
+
+    m = scatter_map(300, seed=4)
+    f = CBFFilter(m)
+    p, cull, r_e = f._settings
+    for pos, vel, u_ref in states(m, 200, seed=31, speed=3.0, accel=20.0):
+        ids = f._candidates(pos, vel, u_ref, 0.0)
+        n = ids.shape[0]
+        record = np.full(6 * n + 3, np.nan)  # a longer buffer: the tail must stay untouched
+        stage = np.full(2 + 3 * 8, np.nan)
+        code, rows_m, a_bind = fill_rows(pos, vel, u_ref, f._settings, f._kinds, f._data, ids, 0.0, record, stage)
+        assert a_bind == pytest.approx(max(cull, np.hypot(*u_ref)))
+        expected = []
+        for i in ids:
+            b, gx, gy, hxx, hxy, hyy = evaluate_barrier(f._kinds[i], pos[0], pos[1], f._data[i], r_e)
+            gn = np.hypot(gx, gy)
+            vhv = hxx * vel[0] ** 2 + 2 * hxy * vel[0] * vel[1] + hyy * vel[1] ** 2
+            rhs = (-vhv - 2 * p * (gx * vel[0] + gy * vel[1]) - p * p * b) / gn
+            if rhs > -a_bind:
+                expected.append((gx / gn, gy / gn, rhs, i))
+        rows = record[: 4 * rows_m].reshape(4, rows_m)
+        assert rows_m == len(expected)
+        assert sorted(rows[3].astype(int).tolist()) == sorted(e[3] for e in expected)
+        by_id = {e[3]: e for e in expected}
+        for j in range(rows_m):
+            np.testing.assert_allclose(rows[:3, j], by_id[int(rows[3, j])][:3], rtol=1e-12, atol=1e-12)
+        violated = rows[0] * u_ref[0] + rows[1] * u_ref[1] < rows[2]
+        assert code == violated.sum() and violated[:code].all() and not violated[code:].any()
+        np.testing.assert_array_equal(record[5 * n : 6 * n], ids)
+        assert np.isnan(record[6 * n :]).all()
+        np.testing.assert_array_equal(stage[:2], -u_ref)
+        if rows_m <= 8:
+            np.testing.assert_array_equal(stage[2 : 2 + 2 * rows_m].reshape(2, rows_m).T, rows[:2].T)
+            np.testing.assert_array_equal(stage[2 + 2 * rows_m : 2 + 3 * rows_m], rows[2])
+
+
+def test_fill_rows_reports_non_finite_input() -> None:
+    from companion.barriers import KIND_WALL, fill_rows
+
+    kinds = np.array([KIND_WALL])
+    data = np.array([[1.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    settings = np.array([2.0, 10.0, 0.3])
+    ok = np.array([1.0, 0.0])
+    bad = np.array([np.nan, 0.0])
+    for args in ((bad, ok, ok), (ok, bad, ok), (ok, ok, bad)):
+        code, m, _ = fill_rows(*args, settings, kinds, data, np.array([0]), 0.0, np.empty(6), np.empty(2))
+        assert (code, m) == (-1, 0)

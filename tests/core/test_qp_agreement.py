@@ -95,3 +95,45 @@ def test_results_stay_valid_after_later_solves(hallway) -> None:
     for push in (-3.0, -6.0, -9.0):
         f.solve(pos, vel, np.array([1.0, push]))
     np.testing.assert_array_equal(first.u, kept)
+
+
+def test_rows_and_barriers_of_a_kept_result_do_not_change(hallway, states) -> None:
+    """Every result owns its kernel record; the shared staging area never leaks into it."""
+    f = CBFFilter(hallway)
+    trial = states(hallway, 50, seed=21)
+    kept = []
+    for pos, vel, u_ref in trial:
+        r = f.solve(pos, vel, u_ref)
+        kept.append((r, r.rows.copy(), r.barrier_table.copy(), r.u.copy()))
+    for r, rows, table, u in kept:
+        np.testing.assert_array_equal(r.rows, rows)
+        np.testing.assert_array_equal(r.barrier_table, table)
+        np.testing.assert_array_equal(r.u, u)
+
+
+def test_bound_piqp_instance_matches_the_explicit_call() -> None:
+    import pytest
+
+    from companion.qp.piqp_adapter import PiqpDense
+
+    rng = np.random.default_rng(3)
+    stage = np.zeros(2 + 3 * 3)
+    bound = PiqpDense(np.eye(2), 3)
+    explicit = PiqpDense(np.eye(2), 3)
+    G_view, h_view = stage[2:8].reshape(2, 3).T, stage[8:11]
+    bound.bind(stage[:2], G_view, h_view)
+    for _ in range(200):
+        G = rng.normal(size=(3, 2))
+        G /= np.linalg.norm(G, axis=1, keepdims=True)
+        h = rng.normal(size=3)
+        q = rng.normal(size=2) * 5
+        stage[:2], G_view[:, :], h_view[:] = q, G, h
+        x_bound = bound.solve_bound()
+        x_explicit = explicit.solve_rows(q, np.asfortranarray(G), h)
+        assert (x_bound is None) == (x_explicit is None)
+        if x_bound is not None:
+            np.testing.assert_array_equal(x_bound, x_explicit)
+    with pytest.raises(ValueError, match="shapes"):
+        bound.bind(stage[:2], G_view[:2], h_view)
+    with pytest.raises(ValueError, match="Fortran"):
+        bound.bind(stage[:2], np.zeros((3, 2)), h_view)
