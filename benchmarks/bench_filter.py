@@ -212,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  bare piqp update+solve       p50 {b50:8.1f}  p99 {b99:8.1f}")
     print(f"    of which: barrier kernel p50 {pct(kernel)[0]:.1f}, force law p50 {pct(force_t)[0]:.1f}")
     r50 = pct(replay_t)[0]
-    print(f"  full step with piqp replayed p50 {r50:8.1f}  -> piqp inside the step ~{fq50 - r50:.1f}, the rest {r50:.1f}")
+    print(f"  full step, piqp replayed     p50 {r50:8.1f}  (piqp in the step ~{fq50 - r50:.1f}, the rest {r50:.1f})")
     print(f"  {gurobi_line}")
     c50, c99 = pct(c_times)
     print(f"  clarabel one-shot QP         p50 {c50:8.1f}  p99 {c99:8.1f}  ({len(c_times)} QPs)")
