@@ -38,6 +38,7 @@ import contextlib
 import hashlib
 import heapq
 import math
+import select
 import struct
 import threading
 import time
@@ -62,6 +63,7 @@ from sim.autopilot import (
 )
 from sim.errors import EmulatorConfigError
 from sim.links import Link, PeerKey, open_link, parse_endpoint
+from sim.mavframe import FrameSpec, FrameWriter, decode_frame
 from sim.vehicle import Setpoint, Vehicle, VehicleParams, wrap_pi
 
 if TYPE_CHECKING:
@@ -83,14 +85,14 @@ _UNSIGNED_OK = {mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_RADIO_S
 _INPUT_BUDGET = 32 * 1024  # bytes per link per tick (a datagram counts >= 128)
 _INPUT_SHARE = 0.4  # real time: at most this share of a tick goes to parsing input
 
-_crc16: Callable[[bytes, int], int] | None
-try:  # the C CRC pymavlink itself uses when installed
-    from fastcrc.crc16 import mcrf4xx as _crc16
-except ImportError:  # pragma: no cover - fastcrc missing: pymavlink's own packer is used
-    _crc16 = None
+#: Frames of one tick go out together, as PX4 batches its UDP output; datagrams stay
+#: below this size (bytes) so they are never fragmented on an Ethernet-sized MTU.
+_DATAGRAM_LIMIT = 1400
+#: Links with a descriptor are read when it is readable, and every this many ticks anyway
+#: (the link's housekeeping, such as forgetting silent UDP peers, runs inside poll).
+_SWEEP_TICKS = 64
 
 M = mavlink
-_HEADER_V2 = struct.Struct("<BBBBBBBHB")
 #: Default telemetry rates on every link (Hz), PX4's onboard/offboard link profile.
 DEFAULT_RATES_HZ: dict[int, float] = {
     M.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
@@ -122,6 +124,17 @@ _CAPABILITIES = (
     | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
     | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
 )  # fmt: skip
+
+
+def _finite_or_nan(xs: tuple[float, float, float]) -> tuple[float, float, float]:
+    """The three components as floats, NaN where not finite (NaN = "not set")."""
+    a, b, c = xs
+    isfinite = math.isfinite
+    return (
+        float(a) if isfinite(a) else math.nan,
+        float(b) if isfinite(b) else math.nan,
+        float(c) if isfinite(c) else math.nan,
+    )
 
 
 def load_signing_key(path: str | Path) -> bytes:
@@ -172,26 +185,6 @@ class _MAVLink(mavlink.MAVLink):
         self.signing.stream_timestamps[stream_key] = timestamp
         self.signing.timestamp = max(self.signing.timestamp, timestamp)
         return True
-
-
-def fast_frame(msg: Any, seq: int, system_id: int, component_id: int) -> bytes:
-    """Unsigned MAVLink 2 frame of a pymavlink message, byte-identical to its ``pack``
-    but without pymavlink's per-call header objects (telemetry is the hot path)."""
-    box: list[bytes] = []
-
-    def grab(_mav: Any, _crc_extra: int, payload: bytes, force_mavlink1: bool = False) -> bytes:
-        box.append(payload)
-        return b""
-
-    msg._pack = grab
-    msg.pack(None)
-    del msg._pack
-    payload = box[0].rstrip(b"\0") or box[0][:1]
-    mid = msg.get_msgId()
-    frame = _HEADER_V2.pack(253, len(payload), 0, 0, seq, system_id, component_id, mid & 0xFFFF, mid >> 16) + payload
-    assert _crc16 is not None
-    crc = _crc16(frame[1:] + bytes((type(msg).crc_extra,)), 0xFFFF)
-    return frame + struct.pack("<H", crc)
 
 
 class _Sink:
@@ -265,12 +258,21 @@ class _LinkState:
         self.link = link
         self.sink = _Sink()
         self.encoder = mavlink.MAVLink(self.sink, emu.config.system_id, emu.config.component_id)
-        self.intervals: dict[int, float] = {}
-        # (due time s, message id, generation); stale generations are skipped
-        self.schedule: list[tuple[float, int, int]] = []
-        self.generation: dict[int, int] = {}
+        #: unsigned frames; its ``seq`` is the link's sequence (the signed encoder follows it)
+        self.writer = FrameWriter(emu.config.system_id, emu.config.component_id)
+        #: frames of this tick, sent together at its end
+        self.out: list[bytes] = []
+        self.out_size = 0
+        #: telemetry streams by message id, and their schedule: a heap of (due s, order, stream)
+        self.streams: dict[int, _Stream] = {}
+        self.schedule: list[tuple[float, int, _Stream]] = []
+        self.next_due = math.inf
         self.parsers: dict[PeerKey, _MAVLink] = {}
         self.index = index
+        self.fd = link.fileno()
+        self.signed = emu.config.signing_key is not None
+        self._emu = emu
+        self._order = 0
         key = emu.config.signing_key
         if key is not None:
             self.encoder.signing.secret_key = key
@@ -282,13 +284,37 @@ class _LinkState:
 
     def set_rate(self, msg_id: int, hz: float, cap_hz: float, now: float) -> None:
         """Stream ``msg_id`` at ``hz`` (capped at ``cap_hz``; <= 0 stops it), first at ``now``."""
-        gen = self.generation.get(msg_id, 0) + 1
-        self.generation[msg_id] = gen
+        old = self.streams.pop(msg_id, None)
+        if old is not None:
+            old.live = False  # its heap entry is skipped when it comes up
         if hz <= 0.0:
-            self.intervals.pop(msg_id, None)
             return
-        self.intervals[msg_id] = 1.0 / min(hz, cap_hz)
-        heapq.heappush(self.schedule, (now, msg_id, gen))
+        emu = self._emu
+        stream = _Stream(msg_id, 1.0 / min(hz, cap_hz), emu._builders[msg_id], emu._specs[msg_id])
+        self.streams[msg_id] = stream
+        self._order += 1
+        heapq.heappush(self.schedule, (now, self._order, stream))
+        self.next_due = self.schedule[0][0]
+
+    def interval(self, msg_id: int) -> float | None:
+        """Current streaming interval of ``msg_id`` (s), None if not streamed."""
+        stream = self.streams.get(msg_id)
+        return None if stream is None else stream.interval
+
+
+class _Stream:
+    """One telemetry stream of a link: what to build, how to frame it, how often."""
+
+    __slots__ = ("build", "interval", "live", "msg_id", "spec")
+
+    def __init__(
+        self, msg_id: int, interval: float, build: Callable[[], tuple[Any, ...]], spec: FrameSpec | None
+    ) -> None:
+        self.msg_id = msg_id
+        self.interval = interval
+        self.build = build
+        self.spec = spec
+        self.live = True
 
 
 Handler = Callable[[Any, "_LinkState", PeerKey], None]
@@ -314,6 +340,8 @@ class Emulator:
         self.config = config or EmulatorConfig()
         cfg = self.config
         self.dt = 1.0 / cfg.rate_hz
+        #: radius of the parallel of latitude through the origin (m), for east <-> longitude
+        self._east_radius_m = EARTH_RADIUS_M * math.cos(math.radians(cfg.origin[0]))
         if cfg.map is not None:
             self.vehicle = Vehicle.from_map(
                 cfg.map,
@@ -335,6 +363,8 @@ class Emulator:
         self.stats = EmulatorStats()
         self.lock = threading.RLock()
         self._links: list[_LinkState] = []
+        self._poller = select.poll()
+        self._fd_less = False  # some link has no descriptor: poll it every tick
         self._pending_acks: list[tuple[float, _LinkState, Any]] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -356,7 +386,8 @@ class Emulator:
             M.MAVLINK_MSG_ID_TIMESYNC: self._on_timesync,
             M.MAVLINK_MSG_ID_SET_MODE: self._on_set_mode,
         }
-        self._builders: dict[int, Callable[[mavlink.MAVLink], Any]] = {
+        #: telemetry: message id -> its field values (pymavlink's ``*_encode`` argument order)
+        self._builders: dict[int, Callable[[], tuple[Any, ...]]] = {
             M.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
             M.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
             M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
@@ -370,6 +401,15 @@ class Emulator:
             M.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
             M.MAVLINK_MSG_ID_BATTERY_STATUS: self._battery_status,
             M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
+        }
+        #: input types decoded without pymavlink's byte-wise parser (see mavframe.decode_frame)
+        self._rx_specs: dict[int, FrameSpec | None] = {
+            msg_id: FrameSpec.of(mavlink.mavlink_map[msg_id])
+            for msg_id in (*self._handlers, M.MAVLINK_MSG_ID_HEARTBEAT)
+        }
+        self._encoders = {msg_id: f"{mavlink.mavlink_map[msg_id].msgname.lower()}_encode" for msg_id in self._builders}
+        self._specs: dict[int, FrameSpec | None] = {
+            msg_id: FrameSpec.of(mavlink.mavlink_map[msg_id]) for msg_id in self._builders
         }
         try:
             for url in listen:
@@ -386,7 +426,12 @@ class Emulator:
     def add_link(self, link: Link) -> Link:
         """Serve an already opened transport as well."""
         with self.lock:
-            self._links.append(_LinkState(link, len(self._links), self))
+            ls = _LinkState(link, len(self._links), self)
+            self._links.append(ls)
+            if ls.fd is not None:
+                self._poller.register(ls.fd, select.POLLIN)
+            else:
+                self._fd_less = True
         return link
 
     @property
@@ -402,6 +447,9 @@ class Emulator:
         self.stop()
         with self.lock:
             for ls in self._links:
+                if ls.fd is not None:
+                    with contextlib.suppress(KeyError, ValueError):
+                        self._poller.unregister(ls.fd)
                 with contextlib.suppress(OSError):
                     ls.link.close()
             self._links.clear()
@@ -437,7 +485,10 @@ class Emulator:
                     for _, ls, msg in due:
                         self._send(ls, msg)
             for ls in self._links:
-                self._send_telemetry(ls, now)
+                if ls.next_due <= now + 1e-9:
+                    self._send_telemetry(ls, now)
+                if ls.out:
+                    self._flush(ls)
             self.stats.ticks += 1
 
     def run_lockstep(self, seconds: float) -> None:
@@ -503,8 +554,16 @@ class Emulator:
 
     # ---------------------------------------------------------------------- input
     def _poll_links(self, time_budget: float | None) -> None:
+        ready = self._poller.poll(0)  # one cheap syscall for every link with a descriptor
+        if not ready and not self._fd_less and self.stats.ticks % _SWEEP_TICKS:
+            return  # nothing waiting anywhere (the common tick)
+        ready_fds = {fd for fd, _ in ready}
+        sweep = self.stats.ticks % _SWEEP_TICKS == 0
         deadline = time.perf_counter() + time_budget if time_budget is not None else math.inf
+        fast_rx = self.config.signing_key is None  # signed links: pymavlink checks every frame
         for ls in self._links:
+            if ls.fd is not None and not sweep and ls.fd not in ready_fds:
+                continue
             try:
                 chunks = ls.link.poll(_INPUT_BUDGET)
             except OSError:
@@ -515,6 +574,11 @@ class Emulator:
                 if deadline != math.inf and time.perf_counter() > deadline:
                     self.stats.rx_dropped += 1
                     continue
+                if fast_rx and not ls.link.stream:
+                    msg = decode_frame(data, self._rx_specs)
+                    if msg is not None:  # one plain frame of a type we handle: no byte-wise parse
+                        self._dispatch(msg, ls, peer)
+                        continue
                 parser = ls.parsers.get(peer)
                 if parser is None:
                     parser = self._new_parser()
@@ -574,33 +638,62 @@ class Emulator:
 
     # ---------------------------------------------------------------------- output
     def _send(self, ls: _LinkState, msg: Any) -> None:
+        """Queue a pymavlink message on ``ls`` (sent at the end of the tick)."""
         if not ls.link.has_peers():
             return
-        enc = ls.encoder
-        if enc.signing.sign_outgoing or _crc16 is None:
+        if ls.signed:
+            enc = ls.encoder
+            enc.seq = ls.writer.seq
             enc.send(msg)
-            ls.link.send(ls.sink.data)
+            ls.writer.seq = enc.seq
+            self._queue(ls, ls.sink.data)
         else:
-            ls.link.send(fast_frame(msg, enc.seq, enc.srcSystem, enc.srcComponent))
-            enc.seq = (enc.seq + 1) % 256
+            self._queue(ls, ls.writer.frame_message(msg))
+
+    def _emit(self, ls: _LinkState, msg_id: int) -> None:
+        """Queue one telemetry message ``msg_id`` (a key of ``_builders``) on ``ls``."""
+        values = self._builders[msg_id]()
+        spec = self._specs[msg_id]
+        if spec is None or ls.signed:
+            self._send(ls, getattr(ls.encoder, self._encoders[msg_id])(*values))
+        elif ls.link.has_peers():
+            self._queue(ls, ls.writer.frame(spec, values))
+
+    def _queue(self, ls: _LinkState, frame: bytes) -> None:
+        if ls.out and not ls.link.stream and ls.out_size + len(frame) > _DATAGRAM_LIMIT:
+            self._flush(ls)
+        ls.out.append(frame)
+        ls.out_size += len(frame)
         self.stats.tx_messages += 1
+
+    def _flush(self, ls: _LinkState) -> None:
+        data = ls.out[0] if len(ls.out) == 1 else b"".join(ls.out)
+        ls.out.clear()
+        ls.out_size = 0
+        ls.link.send(data)
 
     def _broadcast(self, build: Callable[[mavlink.MAVLink], Any]) -> None:
         for ls in self._links:
             self._send(ls, build(ls.encoder))
 
     def _send_telemetry(self, ls: _LinkState, now: float) -> None:
-        sched = ls.schedule
-        if not sched or sched[0][0] > now + 1e-9 or not ls.link.has_peers():
-            return
-        while sched and sched[0][0] <= now + 1e-9:
-            due, msg_id, gen = heapq.heappop(sched)
-            if ls.generation.get(msg_id) != gen:
-                continue  # rate changed since this entry was scheduled
-            interval = ls.intervals[msg_id]
-            nxt = due + interval
-            heapq.heappush(sched, (nxt if nxt > now else now + interval, msg_id, gen))
-            self._send(ls, self._builders[msg_id](ls.encoder))
+        if not ls.link.has_peers():
+            return  # the schedule waits: a new peer gets every stream at once
+        limit = now + 1e-9
+        schedule = ls.schedule
+        writer = ls.writer
+        while schedule and schedule[0][0] <= limit:
+            due, order, stream = heapq.heappop(schedule)
+            if not stream.live:
+                continue  # replaced by a rate change
+            due += stream.interval
+            heapq.heappush(schedule, (due if due > now else now + stream.interval, order, stream))
+            spec = stream.spec
+            if spec is None or ls.signed:
+                self._send(ls, getattr(ls.encoder, self._encoders[stream.msg_id])(*stream.build()))
+            else:
+                self._queue(ls, writer.frame(spec, stream.build()))
+        ls.next_due = schedule[0][0] if schedule else math.inf
 
     def _send_statustext(self, event: Event) -> None:
         text = event.text.encode("ascii", errors="replace")
@@ -631,7 +724,7 @@ class Emulator:
         """(lat deg, lon deg, alt m AMSL) of a local NED point (flat earth at the origin)."""
         lat0, lon0, alt0 = self.config.origin
         lat = lat0 + math.degrees(north / EARTH_RADIUS_M)
-        lon = lon0 + math.degrees(east / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
+        lon = lon0 + math.degrees(east / self._east_radius_m)
         return lat, lon, alt0 - down
 
     def global_to_local(self, lat: float, lon: float) -> tuple[float, float]:
@@ -665,29 +758,33 @@ class Emulator:
             return M.MAV_STATE_CRITICAL
         return M.MAV_STATE_ACTIVE if self.vehicle.armed else M.MAV_STATE_STANDBY
 
-    def _heartbeat(self, enc: mavlink.MAVLink) -> Any:
-        return enc.heartbeat_encode(
-            M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4, self.base_mode(), int(self.autopilot.mode), self.system_status()
+    def _heartbeat(self) -> tuple[Any, ...]:
+        return (
+            M.MAV_TYPE_QUADROTOR,
+            M.MAV_AUTOPILOT_PX4,
+            self.base_mode(),
+            int(self.autopilot.mode),
+            self.system_status(),
         )
 
-    def _sys_status(self, enc: mavlink.MAVLink) -> Any:
+    def _sys_status(self) -> tuple[Any, ...]:
         v = self.vehicle
         present = _SENSORS | _CONTROL | M.MAV_SYS_STATUS_PREARM_CHECK
         enabled = _SENSORS | (_CONTROL if v.armed else 0) | M.MAV_SYS_STATUS_PREARM_CHECK
         health = present
         if v.crashed:
             health &= ~(M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | M.MAV_SYS_STATUS_PREARM_CHECK)
-        return enc.sys_status_encode(present, enabled, health, 250, 16200, 100 if v.armed else 0, 100, 0, 0, 0, 0, 0, 0)
+        return (present, enabled, health, 250, 16200, 100 if v.armed else 0, 100, 0, 0, 0, 0, 0, 0)
 
-    def _extended_sys_state(self, enc: mavlink.MAVLink) -> Any:
-        return enc.extended_sys_state_encode(M.MAV_VTOL_STATE_UNDEFINED, self.autopilot.landed_state())
+    def _extended_sys_state(self) -> tuple[Any, ...]:
+        return (M.MAV_VTOL_STATE_UNDEFINED, self.autopilot.landed_state())
 
-    def _attitude(self, enc: mavlink.MAVLink) -> Any:
+    def _attitude(self) -> tuple[Any, ...]:
         v = self.vehicle
         roll, pitch = v.attitude()
-        return enc.attitude_encode(self._boot_ms(), roll, pitch, v.yaw, 0.0, 0.0, v.yaw_rate)
+        return (self._boot_ms(), roll, pitch, v.yaw, 0.0, 0.0, v.yaw_rate)
 
-    def _attitude_quaternion(self, enc: mavlink.MAVLink) -> Any:
+    def _attitude_quaternion(self) -> tuple[Any, ...]:
         v = self.vehicle
         roll, pitch = v.attitude()
         cr, sr = math.cos(roll / 2), math.sin(roll / 2)
@@ -697,63 +794,60 @@ class Emulator:
             cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
             cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy,
         )  # fmt: skip
-        return enc.attitude_quaternion_encode(self._boot_ms(), *q, 0.0, 0.0, v.yaw_rate)
+        return (self._boot_ms(), *q, 0.0, 0.0, v.yaw_rate)
 
-    def _local_position(self, enc: mavlink.MAVLink) -> Any:
-        v = self.vehicle
-        return enc.local_position_ned_encode(self._boot_ms(), v.n, v.e, v.d, v.vn, v.ve, v.vd)
+    def _local_position(self) -> tuple[Any, ...]:
+        return (self._boot_ms(), *self.vehicle.kinematics())
 
     def _heading_cdeg(self) -> int:
         return round(math.degrees(self.vehicle.yaw) * 100.0) % 36000
 
-    def _global_position(self, enc: mavlink.MAVLink) -> Any:
-        v = self.vehicle
-        lat, lon, alt = self.local_to_global(v.n, v.e, v.d)
-        return enc.global_position_int_encode(
-            self._boot_ms(), round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0), round(-v.d * 1000.0),
-            round(v.vn * 100.0), round(v.ve * 100.0), round(v.vd * 100.0), self._heading_cdeg(),
+    def _global_position(self) -> tuple[Any, ...]:
+        n, e, d, vn, ve, vd = self.vehicle.kinematics()
+        lat, lon, alt = self.local_to_global(n, e, d)
+        return (
+            self._boot_ms(), round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0), round(-d * 1000.0),
+            round(vn * 100.0), round(ve * 100.0), round(vd * 100.0), self._heading_cdeg(),
         )  # fmt: skip
 
-    def _vfr_hud(self, enc: mavlink.MAVLink) -> Any:
+    def _vfr_hud(self) -> tuple[Any, ...]:
         v = self.vehicle
         speed = math.hypot(v.vn, v.ve)
         alt = self.config.origin[2] - v.d
         throttle = 0 if not v.armed else min(100, max(0, round(50.0 * (1.0 - v.ad / 9.80665))))
-        return enc.vfr_hud_encode(speed, speed, round(math.degrees(v.yaw)) % 360, throttle, alt, -v.vd)
+        return (speed, speed, round(math.degrees(v.yaw)) % 360, throttle, alt, -v.vd)
 
-    def _gps_raw(self, enc: mavlink.MAVLink) -> Any:
+    def _gps_raw(self) -> tuple[Any, ...]:
         v = self.vehicle
         lat, lon, alt = self.local_to_global(v.n, v.e, v.d)
         speed = math.hypot(v.vn, v.ve)
         cog = round(math.degrees(math.atan2(v.ve, v.vn)) * 100.0) % 36000 if speed > 0.05 else 0
-        return enc.gps_raw_int_encode(
+        return (
             int(v.t * 1e6), M.GPS_FIX_TYPE_3D_FIX, round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0),
             50, 80, round(speed * 100.0), cog, 14,
         )  # fmt: skip
 
-    def _system_time(self, enc: mavlink.MAVLink) -> Any:
-        return enc.system_time_encode(int(time.time() * 1e6), self._boot_ms())
+    def _system_time(self) -> tuple[Any, ...]:
+        return (int(time.time() * 1e6), self._boot_ms())
 
-    def _home_position(self, enc: mavlink.MAVLink) -> Any:
+    def _home_position(self) -> tuple[Any, ...]:
         hn, he, hd = self.autopilot.home
         lat, lon, alt = self.local_to_global(hn, he, hd)
-        return enc.home_position_encode(
+        return (
             round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0), hn, he, hd,
             (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0, int(self.vehicle.t * 1e6),
         )  # fmt: skip
 
-    def _battery_status(self, enc: mavlink.MAVLink) -> Any:
+    def _battery_status(self) -> tuple[Any, ...]:
         cells = [4050, 4050, 4050, 4050] + [65535] * 6
-        return enc.battery_status_encode(
+        return (
             0, M.MAV_BATTERY_FUNCTION_ALL, M.MAV_BATTERY_TYPE_LIPO, 32767, cells,
             100 if self.vehicle.armed else 0, -1, -1, 100,
         )  # fmt: skip
 
-    def _autopilot_version(self, enc: mavlink.MAVLink) -> Any:
+    def _autopilot_version(self) -> tuple[Any, ...]:
         uid = 0x5349_4D00_0000_0000 | self.config.system_id
-        return enc.autopilot_version_encode(
-            _CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, uid, [0] * 18
-        )
+        return (_CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, uid, [0] * 18)
 
     # ---------------------------------------------------------------- commands
     def _on_command_long(self, msg: Any, ls: _LinkState, peer: PeerKey) -> None:
@@ -792,7 +886,7 @@ class Emulator:
         elif command == M.MAV_CMD_GET_MESSAGE_INTERVAL:
             msg_id = int(p[0]) if math.isfinite(p[0]) else -1
             if msg_id in self._builders:
-                interval = ls.intervals.get(msg_id)
+                interval = ls.interval(msg_id)
                 us = -1 if interval is None else round(interval * 1e6)
                 self._ack(ls, msg, command, CommandResult.ACCEPTED)
                 self._send(ls, ls.encoder.message_interval_encode(msg_id, us))
@@ -805,10 +899,10 @@ class Emulator:
                 self._ack(ls, msg, command, CommandResult.UNSUPPORTED)
             else:
                 self._ack(ls, msg, command, CommandResult.ACCEPTED)
-                self._send(ls, builder(ls.encoder))
+                self._emit(ls, msg_id)
         elif command == M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             self._ack(ls, msg, command, CommandResult.ACCEPTED)
-            self._send(ls, self._autopilot_version(ls.encoder))
+            self._emit(ls, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
         elif command == M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN:
             self._ack(ls, msg, command, self._reboot(p[0]))
         else:
@@ -873,21 +967,21 @@ class Emulator:
         if not self._for_us(msg.target_system, msg.target_component):
             return
         frame, mask, nan = msg.coordinate_frame, msg.type_mask, math.nan
-        if frame == M.MAV_FRAME_LOCAL_NED:
-            pos = [nan if mask & bit else val for bit, val in ((1, msg.x), (2, msg.y), (4, msg.z))]
-            vel = [nan if mask & bit else val for bit, val in ((8, msg.vx), (16, msg.vy), (32, msg.vz))]
-            acc = [nan if mask & bit else val for bit, val in ((64, msg.afx), (128, msg.afy), (256, msg.afz))]
+        if frame == M.MAV_FRAME_LOCAL_NED:  # (written out: this runs for every setpoint)
+            pos = (nan if mask & 1 else msg.x, nan if mask & 2 else msg.y, nan if mask & 4 else msg.z)
+            vel = (nan if mask & 8 else msg.vx, nan if mask & 16 else msg.vy, nan if mask & 32 else msg.vz)
+            acc = (nan if mask & 64 else msg.afx, nan if mask & 128 else msg.afy, nan if mask & 256 else msg.afz)
         elif frame == M.MAV_FRAME_BODY_NED:
             c, s = math.cos(self.vehicle.yaw), math.sin(self.vehicle.yaw)
-            pos = [nan, nan, nan]
+            pos = (nan, nan, nan)
             if mask & (8 | 16 | 32):
-                vel = [nan, nan, nan]
+                vel = (nan, nan, nan)
             else:
-                vel = [c * msg.vx - s * msg.vy, s * msg.vx + c * msg.vy, msg.vz]
+                vel = (c * msg.vx - s * msg.vy, s * msg.vx + c * msg.vy, msg.vz)
             if mask & (64 | 128 | 256):
-                acc = [nan, nan, nan]
+                acc = (nan, nan, nan)
             else:
-                acc = [c * msg.afx - s * msg.afy, s * msg.afx + c * msg.afy, msg.afz]
+                acc = (c * msg.afx - s * msg.afy, s * msg.afx + c * msg.afy, msg.afz)
         else:
             self._reject_setpoint(f"SET_POSITION_TARGET_LOCAL_NED coordinate frame {frame} unsupported")
             return
@@ -899,7 +993,7 @@ class Emulator:
         if not self._for_us(msg.target_system, msg.target_component):
             return
         frame, mask, nan = msg.coordinate_frame, msg.type_mask, math.nan
-        pos = [nan, nan, nan]
+        pos: tuple[float, float, float] = (nan, nan, nan)
         if not mask & (1 | 2 | 4):
             if frame == M.MAV_FRAME_GLOBAL_INT:
                 down = self.config.origin[2] - msg.alt
@@ -909,9 +1003,9 @@ class Emulator:
                 self._reject_setpoint(f"SET_POSITION_TARGET_GLOBAL_INT invalid coordinate frame {frame}")
                 return
             north, east = self.global_to_local(msg.lat_int * 1e-7, msg.lon_int * 1e-7)
-            pos = [north, east, down]
-        vel = [nan if mask & bit else val for bit, val in ((8, msg.vx), (16, msg.vy), (32, msg.vz))]
-        acc = [nan if mask & bit else val for bit, val in ((64, msg.afx), (128, msg.afy), (256, msg.afz))]
+            pos = (north, east, down)
+        vel = (nan if mask & 8 else msg.vx, nan if mask & 16 else msg.vy, nan if mask & 32 else msg.vz)
+        acc = (nan if mask & 64 else msg.afx, nan if mask & 128 else msg.afy, nan if mask & 256 else msg.afz)
         self._accept_setpoint("SET_POSITION_TARGET_GLOBAL_INT", mask, pos, vel, acc, msg.yaw, msg.yaw_rate)
 
     def _reject_setpoint(self, text: str) -> None:
@@ -926,22 +1020,20 @@ class Emulator:
         self,
         name: str,
         mask: int,
-        pos: list[float],
-        vel: list[float],
-        acc: list[float],
+        pos: tuple[float, float, float],
+        vel: tuple[float, float, float],
+        acc: tuple[float, float, float],
         yaw: float,
         yaw_rate: float,
     ) -> None:
-        def clean(xs: list[float]) -> tuple[float, float, float]:
-            a, b, c = (float(x) if math.isfinite(x) else math.nan for x in xs)
-            return a, b, c
-
-        p, v, a = clean(pos), clean(vel), clean(acc)
-        has_acc = any(x == x for x in a)
+        p, v, a = _finite_or_nan(pos), _finite_or_nan(vel), _finite_or_nan(acc)
+        has_acc = a[0] == a[0] or a[1] == a[1] or a[2] == a[2]
         if has_acc and mask & 512:
             self._reject_setpoint(f"{name} force not supported")
             return
-        if not (has_acc or any(x == x for x in p) or any(x == x for x in v)):
+        if not (
+            has_acc or p[0] == p[0] or p[1] == p[1] or p[2] == p[2] or v[0] == v[0] or v[1] == v[1] or v[2] == v[2]
+        ):
             self._reject_setpoint(f"{name} invalid")
             return
         yaw = math.nan if mask & 1024 or not math.isfinite(yaw) else wrap_pi(yaw)

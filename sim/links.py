@@ -106,6 +106,11 @@ class Link:
         """True if someone would receive a send."""
         raise NotImplementedError
 
+    def fileno(self) -> int | None:
+        """A descriptor that is readable whenever :meth:`poll` has data, or None (then the
+        emulator calls ``poll`` every tick)."""
+        return None
+
     def peers(self) -> list[PeerKey]:
         """Active peers."""
         raise NotImplementedError
@@ -142,6 +147,9 @@ class UdpServerLink(Link):
     def address(self) -> tuple[str, int]:
         host, port = self.sock.getsockname()[:2]
         return str(host), int(port)
+
+    def fileno(self) -> int | None:
+        return self.sock.fileno()
 
     def poll(self, budget: int) -> list[tuple[PeerKey, bytes]]:
         out: list[tuple[PeerKey, bytes]] = []
@@ -203,6 +211,9 @@ class UdpClientLink(Link):
     def address(self) -> tuple[str, int]:
         host, port = self.sock.getsockname()[:2]
         return str(host), int(port)
+
+    def fileno(self) -> int | None:
+        return self.sock.fileno()
 
     def poll(self, budget: int) -> list[tuple[PeerKey, bytes]]:
         out: list[tuple[PeerKey, bytes]] = []

@@ -38,13 +38,15 @@ quadrotor's attitude loop recovers from. It is a parameter (``SIM_CRASH_SPD`` ov
 from __future__ import annotations
 
 import math
+from array import array
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
+from numba import njit
 
-from sim.collision import CollisionMap
+from sim.collision import CollisionMap, _nearest_kernel
 from sim.errors import EmulatorConfigError
 
 if TYPE_CHECKING:
@@ -202,6 +204,224 @@ class GroundTruth:
         np.savetxt(path, self.as_array(), delimiter=",", header=",".join(GROUND_TRUTH_FIELDS), comments="")
 
 
+# ----------------------------------------------------------------------------- kernel
+# The vehicle's state lives in one float array (a Python ``array('d')``: numba reads it
+# in place, Python reads its items as plain floats). Slot indices:
+_T, _N, _E, _D, _VN, _VE, _VD, _AN, _AE, _AD, _YAW, _YAW_RATE = range(12)
+_ARMED, _ON_GROUND, _IN_CONTACT, _CRASHED, _CONTACT_TIME, _CONTACT_EVENTS, _CLEARANCE = range(12, 19)
+_SP_VN, _SP_VE, _SP_VD, _SP_YAW_RATE = range(19, 23)
+_CRASH_N, _CRASH_E, _CRASH_SPEED, _CRASH_KIND, _CRASH_INDEX = range(23, 28)
+_STATE_SIZE = 28
+#: What the kernels take for state, setpoint and parameters (numba reads both in place).
+FloatBuffer = np.ndarray | array
+# Setpoint slots: position (3), velocity (3), acceleration (3), yaw, yaw rate; NaN = unset.
+_SETPOINT_SIZE = 11
+# Parameter slots (VehicleParams; fixed_altitude NaN when None; then the disk radius).
+_PARAM_FIELDS = (
+    "vel_tau_xy", "vel_tau_z", "pos_gain_xy", "pos_gain_z", "max_vel_xy", "max_vel_up", "max_vel_down",
+    "max_acc_xy", "max_acc_up", "max_acc_down", "yaw_gain", "max_yaw_rate", "crash_speed", "contact_tolerance",
+    "fixed_altitude",
+)  # fmt: skip
+(
+    _P_TAU_XY, _P_TAU_Z, _P_KP_XY, _P_KP_Z, _P_VMAX_XY, _P_VMAX_UP, _P_VMAX_DN, _P_AMAX_XY, _P_AMAX_UP,
+    _P_AMAX_DN, _P_YAW_GAIN, _P_YAW_RATE_MAX, _P_CRASH_SPEED, _P_CONTACT_TOL, _P_FIXED_ALT, _P_RADIUS,
+) = range(16)  # fmt: skip
+#: step() result: the vehicle crashed in this step (details in the _CRASH_* slots)
+STEP_CRASHED = 1
+
+
+@njit(cache=True)
+def _wrap_pi(angle: float) -> float:
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+@njit(cache=True)
+def _control(x: FloatBuffer, sp: FloatBuffer, prm: FloatBuffer, dt: float) -> None:
+    """The inner loop (module docstring): setpoint -> acceleration and yaw rate, in x."""
+    pn, pe, pd = sp[0], sp[1], sp[2]
+    vn_ff, ve_ff, vd_ff = sp[3], sp[4], sp[5]
+    an_ff, ae_ff, ad_ff = sp[6], sp[7], sp[8]
+    on_ground = x[_ON_GROUND] != 0.0
+    fixed = prm[_P_FIXED_ALT]
+    if fixed == fixed and not on_ground:
+        pd, vd_ff, ad_ff = -fixed, 0.0, 0.0
+    # horizontal
+    acc_only_xy = False
+    if pn == pn and pe == pe:
+        vn_sp = prm[_P_KP_XY] * (pn - x[_N]) + (vn_ff if vn_ff == vn_ff else 0.0)
+        ve_sp = prm[_P_KP_XY] * (pe - x[_E]) + (ve_ff if ve_ff == ve_ff else 0.0)
+    elif vn_ff == vn_ff and ve_ff == ve_ff:
+        vn_sp, ve_sp = vn_ff, ve_ff
+    elif an_ff == an_ff and ae_ff == ae_ff:
+        vn_sp = ve_sp = 0.0
+        acc_only_xy = True
+    else:
+        vn_sp = ve_sp = 0.0
+    speed = math.hypot(vn_sp, ve_sp)
+    if speed > prm[_P_VMAX_XY]:
+        k = prm[_P_VMAX_XY] / speed
+        vn_sp *= k
+        ve_sp *= k
+    if acc_only_xy:
+        an, ae = an_ff, ae_ff
+    else:
+        tau = max(prm[_P_TAU_XY], dt)
+        an = (vn_sp - x[_VN]) / tau + (an_ff if an_ff == an_ff else 0.0)
+        ae = (ve_sp - x[_VE]) / tau + (ae_ff if ae_ff == ae_ff else 0.0)
+    acc = math.hypot(an, ae)
+    if acc > prm[_P_AMAX_XY]:
+        k = prm[_P_AMAX_XY] / acc
+        an *= k
+        ae *= k
+    # vertical
+    if pd == pd:
+        vd_sp = prm[_P_KP_Z] * (pd - x[_D]) + (vd_ff if vd_ff == vd_ff else 0.0)
+    elif vd_ff == vd_ff:
+        vd_sp = vd_ff
+    else:
+        vd_sp = 0.0
+    vd_sp = min(max(vd_sp, -prm[_P_VMAX_UP]), prm[_P_VMAX_DN])
+    if pd != pd and vd_ff != vd_ff and ad_ff == ad_ff:
+        ad = ad_ff
+    else:
+        ad = (vd_sp - x[_VD]) / max(prm[_P_TAU_Z], dt) + (ad_ff if ad_ff == ad_ff else 0.0)
+    ad = min(max(ad, -prm[_P_AMAX_UP]), prm[_P_AMAX_DN])
+    # yaw
+    yaw_sp, yaw_rate_sp = sp[9], sp[10]
+    if yaw_sp == yaw_sp:
+        rate = prm[_P_YAW_GAIN] * _wrap_pi(yaw_sp - x[_YAW]) + (yaw_rate_sp if yaw_rate_sp == yaw_rate_sp else 0.0)
+    elif yaw_rate_sp == yaw_rate_sp:
+        rate = yaw_rate_sp
+    else:
+        rate = 0.0
+    if on_ground and ad >= 0.0:
+        rate = 0.0
+    x[_YAW_RATE] = min(max(rate, -prm[_P_YAW_RATE_MAX]), prm[_P_YAW_RATE_MAX])
+    x[_AN] = an
+    x[_AE] = ae
+    x[_AD] = ad
+    x[_SP_VN] = vn_sp
+    x[_SP_VE] = ve_sp
+    x[_SP_VD] = vd_sp
+    x[_SP_YAW_RATE] = x[_YAW_RATE]
+
+
+@njit(cache=True)
+def _step_kernel(
+    x: FloatBuffer,
+    sp: FloatBuffer,
+    prm: FloatBuffer,
+    dt: float,
+    has_map: bool,
+    walls: np.ndarray,
+    rects: np.ndarray,
+    circles: np.ndarray,
+    cell_start: np.ndarray,
+    cell_items: np.ndarray,
+    grid: np.ndarray,
+) -> int:
+    """One physics step of ``dt`` s on the state ``x`` in place (numba). Returns
+    STEP_CRASHED if the vehicle crashed in this step, else 0."""
+    if x[_ARMED] != 0.0:
+        _control(x, sp, prm, dt)
+    else:
+        x[_AN] = 0.0
+        x[_AE] = 0.0
+        x[_AD] = 0.0 if x[_ON_GROUND] != 0.0 else GRAVITY
+    x[_VN] += x[_AN] * dt
+    x[_VE] += x[_AE] * dt
+    x[_VD] += x[_AD] * dt
+    x[_N] += x[_VN] * dt
+    x[_E] += x[_VE] * dt
+    x[_D] += x[_VD] * dt
+    x[_YAW] = _wrap_pi(x[_YAW] + x[_YAW_RATE] * dt)
+    # ground
+    armed = x[_ARMED] != 0.0
+    if x[_D] >= 0.0:
+        x[_D] = 0.0
+        if x[_VD] > 0.0:
+            x[_VD] = 0.0
+        if not armed or x[_AD] >= 0.0:
+            x[_ON_GROUND] = 1.0
+    elif x[_D] < -0.05:
+        x[_ON_GROUND] = 0.0
+    if x[_ON_GROUND] != 0.0:
+        x[_VN] = 0.0
+        x[_VE] = 0.0
+        if not armed:
+            x[_YAW_RATE] = 0.0
+    x[_T] += dt
+    # collisions: resolve overlaps; contact if the disk touches a surface after the step
+    result = 0
+    contact = False
+    if not has_map:
+        x[_CLEARANCE] = math.inf
+    else:
+        r = prm[_P_RADIUS]
+        touching = False
+        d = math.inf
+        resolved = False
+        for _ in range(4):  # corners need more than one push
+            d, nx, ny, kind, index = _nearest_kernel(x[_N], x[_E], walls, rects, circles, cell_start, cell_items, grid)
+            if d >= r:
+                resolved = True
+                break
+            touching = True
+            vnorm = x[_VN] * nx + x[_VE] * ny  # < 0: moving into the surface
+            if x[_CRASHED] == 0.0 and -vnorm > prm[_P_CRASH_SPEED] and x[_ARMED] != 0.0:
+                x[_CRASH_N] = x[_N] + (r - d) * nx  # disk on the surface
+                x[_CRASH_E] = x[_E] + (r - d) * ny
+                x[_CRASH_SPEED] = -vnorm
+                x[_CRASH_KIND] = kind
+                x[_CRASH_INDEX] = index
+                x[_CRASHED] = 1.0
+                x[_ARMED] = 0.0
+                result = STEP_CRASHED
+            if vnorm < 0.0:
+                x[_VN] -= vnorm * nx
+                x[_VE] -= vnorm * ny
+            if x[_CRASHED] != 0.0:  # lost flight: the wall stops it dead
+                x[_VN] = 0.0
+                x[_VE] = 0.0
+            push = r - d
+            x[_N] += push * nx
+            x[_E] += push * ny
+        if not resolved:
+            d = _nearest_kernel(x[_N], x[_E], walls, rects, circles, cell_start, cell_items, grid)[0]
+        x[_CLEARANCE] = d - r
+        contact = touching or x[_CLEARANCE] <= prm[_P_CONTACT_TOL]
+    if contact:
+        x[_CONTACT_TIME] += dt
+        if x[_IN_CONTACT] == 0.0:
+            x[_CONTACT_EVENTS] += 1.0
+    x[_IN_CONTACT] = 1.0 if contact else 0.0
+    return result
+
+
+def _state_slot(index: int, doc: str) -> property:
+    def get(self: Vehicle) -> float:
+        return self._x[index]
+
+    def put(self: Vehicle, value: float) -> None:
+        self._x[index] = value
+
+    return property(get, put, doc=doc)
+
+
+def _flag_slot(index: int, doc: str) -> property:
+    def get(self: Vehicle) -> bool:
+        return self._x[index] != 0.0
+
+    def put(self: Vehicle, value: bool) -> None:
+        self._x[index] = 1.0 if value else 0.0
+
+    return property(get, put, doc=doc)
+
+
+_EMPTY_F = np.zeros((0, 3))
+_EMPTY_I = np.zeros(1, dtype=np.int64)
+
+
 class Vehicle:
     """The emulated quadrotor (see module docstring). Not thread-safe; the caller steps it.
 
@@ -234,6 +454,15 @@ class Vehicle:
             raise EmulatorConfigError(f"record_interval must be in (0, 0.05] s (>= 20 Hz), got {record_interval!r}")
         self.collision = collision
         self.radius = float(radius)
+        self._x = array("d", bytes(8 * _STATE_SIZE))
+        self._sp = array("d", [_NAN] * _SETPOINT_SIZE)
+        self._prm = array("d", bytes(8 * 16))
+        self._map_arrays = (
+            (True, collision.walls, collision.rects, collision.circles, collision.cell_start,
+             collision.cell_items, collision.grid)
+            if collision is not None
+            else (False, _EMPTY_F, _EMPTY_F, _EMPTY_F, _EMPTY_I, _EMPTY_I, np.zeros(5))
+        )  # fmt: skip
         self.params = params or VehicleParams()
         self._record_interval = float(record_interval)
         self._start = (float(start[0]), float(start[1]), float(start[2]))
@@ -271,32 +500,76 @@ class Vehicle:
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
         """Back to the start pose (as after a reboot); clears crash, contact and records."""
-        self.t = 0.0
+        x = self._x
+        for i in range(_STATE_SIZE):
+            x[i] = 0.0
         self.n, self.e, self.d = self._start
         if self._start_airborne and self.params.fixed_altitude is not None:
             self.d = -self.params.fixed_altitude
         if not self._start_airborne:
             self.d = 0.0
-        self.vn = self.ve = self.vd = 0.0
-        self.an = self.ae = self.ad = 0.0
         self.yaw = wrap_pi(self._start_yaw)
-        self.yaw_rate = 0.0
         self.armed = self._start_airborne
         self.on_ground = not self._start_airborne
         self.crash: CrashReport | None = None
-        self.in_contact = False
-        self.contact_time = 0.0
-        self.contact_events = 0
         self.clearance = math.inf
         self.setpoint = Setpoint.hold(self.n, self.e, self.d, self.yaw)
         self.setpoint_count = 0
         self._setpoints_at_last_row = 0
-        self._sp_v = (0.0, 0.0, 0.0)
-        self._sp_yaw_rate = 0.0
         self.ground_truth = GroundTruth(self._record_interval)
         self._update_clearance()
         self._record()  # row at t = 0, then every record_interval
         self._next_record = self._record_interval
+
+    # The state, as attributes (stored in one array the numba step works on in place).
+    t = _state_slot(_T, "simulated time (s)")
+    n = _state_slot(_N, "north (m)")
+    e = _state_slot(_E, "east (m)")
+    d = _state_slot(_D, "down (m; 0 is the ground)")
+    vn = _state_slot(_VN, "north velocity (m/s)")
+    ve = _state_slot(_VE, "east velocity (m/s)")
+    vd = _state_slot(_VD, "down velocity (m/s)")
+    an = _state_slot(_AN, "north acceleration (m/s^2)")
+    ae = _state_slot(_AE, "east acceleration (m/s^2)")
+    ad = _state_slot(_AD, "down acceleration (m/s^2)")
+    yaw = _state_slot(_YAW, "heading (rad)")
+    yaw_rate = _state_slot(_YAW_RATE, "yaw rate (rad/s)")
+    contact_time = _state_slot(_CONTACT_TIME, "time spent touching a surface (s)")
+    clearance = _state_slot(_CLEARANCE, "distance from the disk to the nearest surface (m)")
+    armed = _flag_slot(_ARMED, "motors running")
+    on_ground = _flag_slot(_ON_GROUND, "resting on the ground")
+    in_contact = _flag_slot(_IN_CONTACT, "touching a surface after the last step")
+
+    @property
+    def contact_events(self) -> int:
+        """Number of separate contacts so far."""
+        return int(self._x[_CONTACT_EVENTS])
+
+    @property
+    def params(self) -> VehicleParams:
+        """Inner-loop and collision parameters (assign a new VehicleParams to change them)."""
+        return self._params
+
+    @params.setter
+    def params(self, value: VehicleParams) -> None:
+        self._params = value
+        prm = self._prm
+        for i, name in enumerate(_PARAM_FIELDS):
+            v = getattr(value, name)
+            prm[i] = _NAN if v is None else float(v)
+        prm[_P_RADIUS] = self.radius
+
+    @property
+    def setpoint(self) -> Setpoint:
+        """The setpoint the inner loop tracks."""
+        return self._setpoint
+
+    @setpoint.setter
+    def setpoint(self, value: Setpoint) -> None:
+        self._setpoint = value
+        self._sp[0:9] = array("d", (*value.position, *value.velocity, *value.acceleration))
+        self._sp[9] = value.yaw
+        self._sp[10] = value.yaw_rate
 
     @property
     def crashed(self) -> bool:
@@ -313,13 +586,20 @@ class Vehicle:
 
     def attitude(self) -> tuple[float, float]:
         """(roll, pitch) in rad that a quadrotor needs for the current horizontal acceleration."""
-        if not self.armed or self.on_ground:
+        x = self._x  # (slots read directly: telemetry calls this at 100 Hz)
+        if x[_ARMED] == 0.0 or x[_ON_GROUND] != 0.0:
             return 0.0, 0.0
-        c, s = math.cos(self.yaw), math.sin(self.yaw)
-        fwd = c * self.an + s * self.ae
-        right = -s * self.an + c * self.ae
-        lift = GRAVITY - self.ad
+        yaw, an, ae = x[_YAW], x[_AN], x[_AE]
+        c, s = math.cos(yaw), math.sin(yaw)
+        fwd = c * an + s * ae
+        right = -s * an + c * ae
+        lift = GRAVITY - x[_AD]
         return math.atan2(right, lift), -math.atan2(fwd, lift)
+
+    def kinematics(self) -> tuple[float, float, float, float, float, float]:
+        """(north, east, down) m and (v_north, v_east, v_down) m/s in one call."""
+        x = self._x
+        return x[_N], x[_E], x[_D], x[_VN], x[_VE], x[_VD]
 
     # --------------------------------------------------------------- commands
     def set_setpoint(self, setpoint: Setpoint) -> None:
@@ -339,102 +619,18 @@ class Vehicle:
     # ------------------------------------------------------------------- step
     def step(self, dt: float) -> None:
         """Advance the physics by ``dt`` seconds (> 0)."""
-        p = self.params
-        if self.armed:
-            self._control(p, dt)
-        else:
-            self.an = self.ae = 0.0
-            self.ad = 0.0 if self.on_ground else GRAVITY
-        self.vn += self.an * dt
-        self.ve += self.ae * dt
-        self.vd += self.ad * dt
-        self.n += self.vn * dt
-        self.e += self.ve * dt
-        self.d += self.vd * dt
-        self.yaw = wrap_pi(self.yaw + self.yaw_rate * dt)
-        # ground
-        if self.d >= 0.0:
-            self.d = 0.0
-            if self.vd > 0.0:
-                self.vd = 0.0
-            if not self.armed or self.ad >= 0.0:
-                self.on_ground = True
-        elif self.d < -0.05:
-            self.on_ground = False
-        if self.on_ground:
-            self.vn = self.ve = 0.0
-            self.yaw_rate = 0.0 if not self.armed else self.yaw_rate
-        self.t += dt
-        contact = self._collide()
-        if contact:
-            self.contact_time += dt
-            if not self.in_contact:
-                self.contact_events += 1
-        self.in_contact = contact
-        if self.t + 1e-12 >= self._next_record:
+        if _step_kernel(self._x, self._sp, self._prm, dt, *self._map_arrays) == STEP_CRASHED:
+            x = self._x
+            assert self.collision is not None
+            label = self.collision.label(int(x[_CRASH_KIND]), int(x[_CRASH_INDEX]))
+            self.crash = CrashReport(x[_T], (x[_CRASH_N], x[_CRASH_E]), x[_CRASH_SPEED], label)
+            if self.on_crash is not None:
+                self.on_crash(self.crash)
+        if self._x[_T] + 1e-12 >= self._next_record:
             self._record()
             self._next_record += self._record_interval
-            if self._next_record <= self.t:
-                self._next_record = self.t + self._record_interval
-
-    def _control(self, p: VehicleParams, dt: float) -> None:
-        sp = self.setpoint
-        (pn, pe, pd), (vn_ff, ve_ff, vd_ff), (an_ff, ae_ff, ad_ff) = sp.position, sp.velocity, sp.acceleration
-        if p.fixed_altitude is not None and not self.on_ground:
-            pd, vd_ff, ad_ff = -p.fixed_altitude, 0.0, 0.0
-        # horizontal
-        acc_only_xy = False
-        if pn == pn and pe == pe:
-            vn_sp = p.pos_gain_xy * (pn - self.n) + (vn_ff if vn_ff == vn_ff else 0.0)
-            ve_sp = p.pos_gain_xy * (pe - self.e) + (ve_ff if ve_ff == ve_ff else 0.0)
-        elif vn_ff == vn_ff and ve_ff == ve_ff:
-            vn_sp, ve_sp = vn_ff, ve_ff
-        elif an_ff == an_ff and ae_ff == ae_ff:
-            vn_sp = ve_sp = 0.0
-            acc_only_xy = True
-        else:
-            vn_sp = ve_sp = 0.0
-        speed = math.hypot(vn_sp, ve_sp)
-        if speed > p.max_vel_xy:
-            k = p.max_vel_xy / speed
-            vn_sp *= k
-            ve_sp *= k
-        if acc_only_xy:
-            an, ae = an_ff, ae_ff
-        else:
-            an = (vn_sp - self.vn) / max(p.vel_tau_xy, dt) + (an_ff if an_ff == an_ff else 0.0)
-            ae = (ve_sp - self.ve) / max(p.vel_tau_xy, dt) + (ae_ff if ae_ff == ae_ff else 0.0)
-        acc = math.hypot(an, ae)
-        if acc > p.max_acc_xy:
-            k = p.max_acc_xy / acc
-            an *= k
-            ae *= k
-        # vertical
-        if pd == pd:
-            vd_sp = p.pos_gain_z * (pd - self.d) + (vd_ff if vd_ff == vd_ff else 0.0)
-        elif vd_ff == vd_ff:
-            vd_sp = vd_ff
-        else:
-            vd_sp = 0.0
-        vd_sp = min(max(vd_sp, -p.max_vel_up), p.max_vel_down)
-        if pd != pd and vd_ff != vd_ff and ad_ff == ad_ff:
-            ad = ad_ff
-        else:
-            ad = (vd_sp - self.vd) / max(p.vel_tau_z, dt) + (ad_ff if ad_ff == ad_ff else 0.0)
-        ad = min(max(ad, -p.max_acc_up), p.max_acc_down)
-        # yaw
-        if sp.yaw == sp.yaw:
-            rate = p.yaw_gain * wrap_pi(sp.yaw - self.yaw) + (sp.yaw_rate if sp.yaw_rate == sp.yaw_rate else 0.0)
-        elif sp.yaw_rate == sp.yaw_rate:
-            rate = sp.yaw_rate
-        else:
-            rate = 0.0
-        if self.on_ground and ad >= 0.0:
-            rate = 0.0
-        self.yaw_rate = min(max(rate, -p.max_yaw_rate), p.max_yaw_rate)
-        self.an, self.ae, self.ad = an, ae, ad
-        self._sp_v = (vn_sp, ve_sp, vd_sp)
-        self._sp_yaw_rate = self.yaw_rate
+            if self._next_record <= self._x[_T]:
+                self._next_record = self._x[_T] + self._record_interval
 
     def _update_clearance(self) -> float:
         if self.collision is None:
@@ -444,65 +640,14 @@ class Vehicle:
         self.clearance = d - self.radius
         return d
 
-    def _collide(self) -> bool:
-        """Resolve overlaps; returns True if the disk touches a surface after this step."""
-        col = self.collision
-        if col is None:
-            self.clearance = math.inf
-            return False
-        r = self.radius
-        touching = False
-        d = math.inf
-        for _ in range(4):  # corners need more than one push
-            d, nx, ny, kind, index = col.query(self.n, self.e)
-            if d >= r:
-                break
-            touching = True
-            vn = self.vn * nx + self.ve * ny  # < 0: moving into the surface
-            if self.crash is None and -vn > self.params.crash_speed and self.armed:
-                at = (self.n + (r - d) * nx, self.e + (r - d) * ny)  # disk on the surface
-                self.crash = CrashReport(self.t, at, -vn, col.label(kind, index))
-                self.armed = False
-                if self.on_crash is not None:
-                    self.on_crash(self.crash)
-            if vn < 0.0:
-                self.vn -= vn * nx
-                self.ve -= vn * ny
-            if self.crash is not None:  # lost flight: the wall stops it dead
-                self.vn = self.ve = 0.0
-            push = r - d
-            self.n += push * nx
-            self.e += push * ny
-        else:
-            d = col.query(self.n, self.e)[0]
-        self.clearance = d - r
-        return touching or self.clearance <= self.params.contact_tolerance
-
     def _record(self) -> None:
+        x = self._x
         fresh = 1.0 if self.setpoint_count != self._setpoints_at_last_row else 0.0
         self._setpoints_at_last_row = self.setpoint_count
-        svn, sve, svd = self._sp_v
         self.ground_truth.rows.append(
             (
-                self.t,
-                self.n,
-                self.e,
-                self.d,
-                self.vn,
-                self.ve,
-                self.vd,
-                self.yaw,
-                self.yaw_rate,
-                self.clearance,
-                1.0 if self.in_contact else 0.0,
-                self.contact_time,
-                1.0 if self.armed else 0.0,
-                1.0 if self.crash is not None else 0.0,
-                svn,
-                sve,
-                svd,
-                self._sp_yaw_rate,
-                float(self.setpoint_count),
-                fresh,
+                x[_T], x[_N], x[_E], x[_D], x[_VN], x[_VE], x[_VD], x[_YAW], x[_YAW_RATE], x[_CLEARANCE],
+                x[_IN_CONTACT], x[_CONTACT_TIME], x[_ARMED], 1.0 if self.crash is not None else 0.0,
+                x[_SP_VN], x[_SP_VE], x[_SP_VD], x[_SP_YAW_RATE], float(self.setpoint_count), fresh,
             )
-        )
+        )  # fmt: skip

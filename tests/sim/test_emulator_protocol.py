@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import pty
@@ -11,6 +12,7 @@ from collections import Counter
 
 import pytest
 from conftest import M, MavClient, acks, fly_to_hover, step_until, texts
+from pymavlink.dialects.v20 import common as mavlink
 
 from companion.maps import Map
 from sim.emulator import FLIGHT_SW_VERSION, Emulator, EmulatorConfig
@@ -260,6 +262,34 @@ def test_parameter_protocol(lockstep: tuple[Emulator, MavClient]) -> None:
     assert got["MIS_TAKEOFF_ALT"] == pytest.approx(1.5)  # the map altitude
     assert emu.params["COM_OF_LOSS_T"] == 0.5 and emu.params["COM_OBL_RC_ACT"] == 4
     assert any("MPC_XY_VEL_MAX" in t for t in texts(c))
+
+
+def test_one_tick_goes_out_in_datagrams_below_the_mtu_with_contiguous_sequence(
+    lockstep: tuple[Emulator, MavClient],
+) -> None:
+    """Frames of a tick are batched (as PX4 does); a parameter dump splits into datagrams
+    of at most 1400 bytes that carry whole frames, numbered without gaps."""
+    emu, c = lockstep
+    c.drain()
+    for _ in range(3):  # three dumps (~2.3 kB) answered within one tick
+        c.send(c.mav.param_request_list_encode(1, 1))
+    emu.step()
+    datagrams = []
+    while True:
+        try:
+            datagrams.append(c.sock.recv(65535))
+        except BlockingIOError:
+            break
+    assert len(datagrams) >= 2 and all(len(d) <= 1400 for d in datagrams)
+    frames = []
+    for d in datagrams:
+        parser = mavlink.MAVLink(None)
+        msgs = parser.parse_buffer(d) or []
+        assert sum(len(m.get_msgbuf()) for m in msgs) == len(d)  # whole frames only
+        frames += msgs
+    assert sum(m.get_type() == "PARAM_VALUE" for m in frames) == 3 * len(emu.params)
+    seqs = [m.get_seq() for m in frames]
+    assert all((b - a) % 256 == 1 for a, b in itertools.pairwise(seqs))
 
 
 def test_timesync_is_answered(lockstep: tuple[Emulator, MavClient]) -> None:

@@ -222,3 +222,26 @@ def test_bad_parameters_raise_emulator_errors() -> None:
         VehicleParams(crash_speed=-1.0)
     with pytest.raises(EmulatorError, match="record_interval"):
         Vehicle(None, 0.25, record_interval=0.1)
+
+
+def test_new_params_take_effect_in_the_compiled_step() -> None:
+    """The step runs on a packed copy of the parameters: assigning new ones must reach it."""
+    from dataclasses import replace
+
+    v = free()
+    v.set_setpoint(Setpoint.velocity_ned(0.0, 10.0))
+    run(v, 20.0)
+    assert v.ve == pytest.approx(10.0, abs=1e-3)
+    v.params = replace(v.params, max_vel_xy=2.0)
+    run(v, 20.0)
+    assert v.ve == pytest.approx(2.0, abs=1e-3)
+
+
+def test_state_attributes_are_plain_values_and_kinematics_agrees(hallway: Map) -> None:
+    v = Vehicle.from_map(hallway, airborne=True)
+    v.set_setpoint(Setpoint.velocity_ned(0.4, 0.3))
+    run(v, 1.0)
+    assert type(v.n) is float and type(v.armed) is bool and type(v.contact_events) is int
+    assert v.kinematics() == (v.n, v.e, v.d, v.vn, v.ve, v.vd)
+    state = v.state()
+    assert state.position == (v.n, v.e, v.d) and state.time == pytest.approx(1.0)
