@@ -141,3 +141,63 @@ def test_specs_follow_pymavlinks_signatures() -> None:
         params = [p for p in inspect.signature(encode).parameters if p != "self"]
         assert params == list(cls.fieldnames), cls.msgname
         assert len(spec.padding) == len(params)
+
+
+def _same_message(a: Any, b: Any) -> None:
+    assert type(a) is type(b)
+    assert a.to_dict() == b.to_dict()
+    assert (a.get_seq(), a.get_srcSystem(), a.get_srcComponent(), a.get_msgId()) == (
+        b.get_seq(), b.get_srcSystem(), b.get_srcComponent(), b.get_msgId(),
+    )  # fmt: skip
+    assert bytes(a.get_msgbuf()) == bytes(b.get_msgbuf()) and a.get_crc() == b.get_crc()
+    assert a.get_signed() is False
+
+
+def test_decode_gives_what_pymavlinks_parser_gives_for_every_scalar_type() -> None:
+    from sim.mavframe import decode_frame
+
+    rng = np.random.default_rng(7)
+    specs = {cls.id: FrameSpec.of(cls) for cls in CLASSES}
+    decoded = 0
+    for cls in CLASSES:
+        if specs[cls.id] is None:
+            continue
+        for trial in range(4):
+            args = _encode_args(cls, rng, zero=trial == 0)
+            frame = _reference(cls, args, trial)
+            reference = mavlink.MAVLink(None).parse_buffer(frame)
+            assert reference is not None and len(reference) == 1
+            fast = decode_frame(frame, specs)
+            assert fast is not None, cls.msgname
+            _same_message(fast, reference[0])
+            decoded += 1
+    assert decoded > 400
+
+
+def test_decode_leaves_everything_else_to_pymavlink() -> None:
+    from sim.mavframe import decode_frame
+
+    specs = {cls.id: FrameSpec.of(cls) for cls in CLASSES}
+    mav = mavlink.MAVLink(None, 255, 190)
+    frame = bytes(mav.heartbeat_encode(6, 8, 0, 0, 0).pack(mav))
+    assert decode_frame(frame, specs) is not None
+    bad_crc = frame[:-1] + bytes(((frame[-1] + 1) % 256,))
+    assert decode_frame(bad_crc, specs) is None
+    assert decode_frame(frame[:-1], specs) is None  # truncated
+    assert decode_frame(frame + frame, specs) is None  # two frames in one datagram
+    assert decode_frame(frame, {}) is None  # a type the caller does not fast-path
+    assert decode_frame(b"\xfe" + frame[1:], specs) is None  # MAVLink 1 magic
+    signer = mavlink.MAVLink(None, 255, 190)
+    signer.signing.secret_key = bytes(32)
+    signer.signing.sign_outgoing = True
+    signed = bytes(signer.heartbeat_encode(6, 8, 0, 0, 0).pack(signer))
+    assert decode_frame(signed, specs) is None  # signed: pymavlink checks the signature
+    rng = np.random.default_rng(8)
+    for _ in range(5000):  # garbage never raises
+        n = int(rng.integers(0, 80))
+        junk = bytearray(rng.integers(0, 256, n, dtype=np.uint8).tobytes())
+        if n > 2 and rng.random() < 0.5:
+            junk[0] = 0xFD
+            junk[1] = max(0, n - 12) & 0xFF
+            junk[2] = 0
+        decode_frame(bytes(junk), specs)
