@@ -164,6 +164,17 @@ def main(argv: list[str] | None = None) -> int:
         cbf_force(u_ref, vel, core.force)
         force_t.append(time.perf_counter_ns() - t0)
 
+    # The PRF force law (condition PRF) on the same states, for comparison with the CBF step.
+    from companion.feedback import PRFField
+    from companion.geometry import MapGeometry
+
+    prf = PRFField(MapGeometry.from_map(hallway), hallway.vehicle_radius_m, core.force)
+    prf_t = []
+    for pos, vel, _u in qp_states[:20000]:
+        t0 = time.perf_counter_ns()
+        prf.force(pos, vel)
+        prf_t.append(time.perf_counter_ns() - t0)
+
     # The same full steps with piqp's update+solve replaced by a replay of its answers:
     # what the step costs without the QP (caches stay warmer without piqp, so this is a
     # lower bound of the non-QP share; full minus this is piqp's cost inside the step).
@@ -213,6 +224,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"    of which: barrier kernel p50 {pct(kernel)[0]:.1f}, force law p50 {pct(force_t)[0]:.1f}")
     r50 = pct(replay_t)[0]
     print(f"  full step, piqp replayed     p50 {r50:8.1f}  (piqp in the step ~{fq50 - r50:.1f}, the rest {r50:.1f})")
+    p50_prf, p99_prf = pct(prf_t)
+    print(f"  PRF force law (condition PRF) p50 {p50_prf:8.1f}  p99 {p99_prf:8.1f}")
     print(f"  {gurobi_line}")
     c50, c99 = pct(c_times)
     print(f"  clarabel one-shot QP         p50 {c50:8.1f}  p99 {c99:8.1f}  ({len(c_times)} QPs)")

@@ -29,9 +29,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from companion.geometry import MapGeometry
 from companion.params import ForceParams
+from companion.spatial import ObstacleGrid
 
 __all__ = ["Condition", "Force", "PRFField", "cbf_force", "no_force", "prf_force", "saturate"]
 
@@ -59,6 +61,8 @@ class Force:
 
 _ZERO = np.zeros(2)
 _array = np.array
+#: PRF over maps with at least this many boxes and pillars uses a grid to skip far ones.
+_PRF_GRID_ABOVE = 64
 
 
 def saturate(vector: np.ndarray, max_norm: float) -> tuple[np.ndarray, bool, float]:
@@ -108,6 +112,17 @@ class PRFField:
         self.radius_m = float(vehicle_radius_m)
         self.params = params
         self._corners_local = np.array([[1.0, 1.0], [1.0, -1.0], [-1.0, -1.0], [-1.0, 1.0]])
+        # Large maps: only obstacles whose centre is within bound + |ab| + r + d0 of the
+        # vehicle can come within d0 of the critical region; the rest have risk 0.
+        self._all_circles = np.arange(len(geometry.circle_radii), dtype=np.int64)
+        self._all_rects = np.arange(len(geometry.rect_cos), dtype=np.int64)
+        self._circle_grid = self._rect_grid = None
+        if len(self._all_circles) + len(self._all_rects) >= _PRF_GRID_ABOVE:
+            ones_c = np.ones(len(self._all_circles))
+            ones_r = np.ones(len(self._all_rects))
+            self._circle_grid = ObstacleGrid(self._all_circles, geometry.circle_centers, geometry.circle_radii, ones_c)
+            rect_bounds = np.hypot(geometry.rect_half[:, 0], geometry.rect_half[:, 1])
+            self._rect_grid = ObstacleGrid(self._all_rects, geometry.rect_centers, rect_bounds, ones_r)
 
     def critical_segment(self, position: np.ndarray, velocity: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The braking segment (start, end) whose r-capsule is the critical region (m)."""
@@ -175,20 +190,38 @@ class PRFField:
         return np.where(hit, 0.0, best)
 
     def force(self, position: np.ndarray, velocity: np.ndarray) -> Force:
-        """The PRF force (N, world frame) for the vehicle state (m, m/s)."""
+        """The PRF force (N, world frame) for the vehicle state (m, m/s). One compiled pass
+        over every obstacle (:func:`_prf_nearest`); :meth:`distances` is the vectorised
+        equivalent, kept for inspection and as the tests' reference."""
         pos = np.asarray(position, dtype=float)[:2]
         vel = np.asarray(velocity, dtype=float)[:2]
-        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
+        px, py, vx, vy = float(pos[0]), float(pos[1]), float(vel[0]), float(vel[1])
+        if not (math.isfinite(px) and math.isfinite(py) and math.isfinite(vx) and math.isfinite(vy)):
             return Force(_ZERO.copy(), False, 0.0, 0.0, "prf: non-finite state")
+        speed = math.hypot(vx, vy)
+        stop = speed * speed / (2.0 * self.params.prf_max_decel)
+        bx, by = (px + vx / speed * stop, py + vy / speed * stop) if speed > 1e-9 else (px, py)
+        g = self.geometry
         d0 = self.params.prf_d0_m
+        circles, rects = self._all_circles, self._all_rects
+        if self._circle_grid is not None and self._rect_grid is not None:
+            margin = self.radius_m + d0 + 1e-6
+            circles = np.sort(self._circle_grid.query(px, py, stop, margin))  # ascending: same ties
+            rects = np.sort(self._rect_grid.query(px, py, stop, margin))
+        nearest = _prf_nearest(
+            px, py, bx, by, self.radius_m, g.wall_normals, g.wall_offsets, g.circle_centers, g.circle_radii,
+            circles, g.rect_centers, g.rect_cos, g.rect_sin, g.rect_half, rects,
+        )  # fmt: skip
         best_risk, best_d, best_kind, best_index = 0.0, math.inf, "", -1
-        for kind, dist in self.distances(pos, vel).items():
-            if dist.size == 0:
+        for kind, i, dist in (
+            ("wall", nearest[0], nearest[1]), ("circle", nearest[2], nearest[3]), ("rectangle", nearest[4], nearest[5])
+        ):  # fmt: skip
+            if i < 0:
                 continue
-            i = int(np.argmin(dist))
-            risk = float(prf_risk(np.array([dist[i] / d0]))[0]) if dist[i] < d0 else 0.0
-            if risk > best_risk or (risk == best_risk and risk > 0.0 and dist[i] < best_d):
-                best_risk, best_d, best_kind, best_index = risk, float(dist[i]), kind, i
+            x = min(max(dist / d0, 0.0), 1.0)
+            risk = math.cos(x * (math.pi / 2.0) + math.pi / 2.0) + 1.0 if dist < d0 else 0.0
+            if risk > best_risk or (risk == best_risk and risk > 0.0 and dist < best_d):
+                best_risk, best_d, best_kind, best_index = risk, dist, kind, int(i)
         if best_risk <= 0.0:
             return Force(_ZERO.copy(), False, 0.0, 0.0, "prf")
         direction = self._away_from(best_kind, best_index, pos)
@@ -198,15 +231,106 @@ class PRFField:
         return Force(vector, clipped, raw, best_risk, f"prf: {label}")
 
     def _away_from(self, kind: str, index: int, pos: np.ndarray) -> np.ndarray:
+        """Unit vector from obstacle ``index``'s nearest surface point to ``pos``."""
         g = self.geometry
         if kind == "wall":
             return g.wall_normals[index].copy()
         if kind == "circle":
-            _, normals = g.circle_distances(pos)
-        else:
-            _, normals = g.rectangle_distances(pos)
-        n: np.ndarray = normals[index]
+            d = pos - g.circle_centers[index]
+            norm = math.hypot(float(d[0]), float(d[1]))
+            return d / norm if norm > 0.0 else np.array([1.0, 0.0])
+        _, normals = g.rectangle_distances(pos, index)
+        n: np.ndarray = normals[0]
         return n
+
+
+@njit(cache=True)
+def _segment_point_distance(px: float, py: float, ax: float, ay: float, bx: float, by: float) -> float:
+    """Distance (m) from point p to the segment ab."""
+    abx = bx - ax
+    aby = by - ay
+    denom = abx * abx + aby * aby
+    if denom < 1e-18:
+        return math.hypot(px - ax, py - ay)
+    t = ((px - ax) * abx + (py - ay) * aby) / denom
+    t = min(max(t, 0.0), 1.0)
+    return math.hypot(px - (ax + t * abx), py - (ay + t * aby))
+
+
+@njit(cache=True)
+def _prf_nearest(
+    ax: float,
+    ay: float,
+    bx: float,
+    by: float,
+    r: float,
+    wall_normals: np.ndarray,
+    wall_offsets: np.ndarray,
+    circle_centers: np.ndarray,
+    circle_radii: np.ndarray,
+    circle_ids: np.ndarray,
+    rect_centers: np.ndarray,
+    rect_cos: np.ndarray,
+    rect_sin: np.ndarray,
+    rect_half: np.ndarray,
+    rect_ids: np.ndarray,
+) -> tuple[int, float, int, float, int, float]:
+    """Per kind (walls, pillars, boxes), the obstacle nearest the critical region (the
+    r-capsule of segment ab) and that distance (m): (index, distance) x 3, index -1 if
+    none of the kind was given. Pillars and boxes: only those in ``circle_ids`` /
+    ``rect_ids`` (ascending). Same formulas and tie-breaking as ``distances``."""
+    wi, wd = -1, math.inf
+    for i in range(wall_offsets.shape[0]):
+        da = wall_normals[i, 0] * ax + wall_normals[i, 1] * ay - wall_offsets[i]
+        db = wall_normals[i, 0] * bx + wall_normals[i, 1] * by - wall_offsets[i]
+        d = min(da, db) - r
+        if d < wd:
+            wi, wd = i, d
+    ci, cd = -1, math.inf
+    for i in circle_ids:
+        d = _segment_point_distance(circle_centers[i, 0], circle_centers[i, 1], ax, ay, bx, by) - circle_radii[i] - r
+        if d < cd:
+            ci, cd = i, d
+    ri, rd = -1, math.inf
+    for i in rect_ids:
+        c = rect_cos[i]
+        s = rect_sin[i]
+        hx = rect_half[i, 0]
+        hy = rect_half[i, 1]
+        dxa = ax - rect_centers[i, 0]
+        dya = ay - rect_centers[i, 1]
+        dxb = bx - rect_centers[i, 0]
+        dyb = by - rect_centers[i, 1]
+        lax = c * dxa + s * dya
+        lay = -s * dxa + c * dya
+        lbx = c * dxb + s * dyb
+        lby = -s * dxb + c * dyb
+        best = min(
+            math.hypot(max(abs(lax) - hx, 0.0), max(abs(lay) - hy, 0.0)),
+            math.hypot(max(abs(lbx) - hx, 0.0), max(abs(lby) - hy, 0.0)),
+        )
+        for sx, sy in ((1.0, 1.0), (1.0, -1.0), (-1.0, -1.0), (-1.0, 1.0)):
+            best = min(best, _segment_point_distance(sx * hx, sy * hy, lax, lay, lbx, lby))
+        # the segment crossing the box (slab test): distance 0
+        t0, t1, hit = 0.0, 1.0, True
+        for axis in range(2):
+            la = lax if axis == 0 else lay
+            dl = (lbx - lax) if axis == 0 else (lby - lay)
+            h = hx if axis == 0 else hy
+            if abs(dl) < 1e-12:
+                if abs(la) > h:
+                    hit = False
+            else:
+                ta = (-h - la) / dl
+                tb = (h - la) / dl
+                t0 = max(t0, min(ta, tb))
+                t1 = min(t1, max(ta, tb))
+        if hit and t0 <= t1:
+            best = 0.0
+        d = best - r
+        if d < rd:
+            ri, rd = i, d
+    return wi, wd, ci, cd, ri, rd
 
 
 def prf_force(position: np.ndarray, velocity: np.ndarray, field: PRFField) -> Force:

@@ -80,14 +80,14 @@ class MapGeometry:
         """Signed distance to each wall (m, positive on the safe side)."""
         return self.wall_normals @ point - self.wall_offsets
 
-    def rectangle_distances(self, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Signed distance (m) to each box and the outward unit normal at the nearest point."""
-        d = point - self.rect_centers
-        local = np.stack(
-            [self.rect_cos * d[:, 0] + self.rect_sin * d[:, 1], -self.rect_sin * d[:, 0] + self.rect_cos * d[:, 1]],
-            axis=1,
-        )
-        excess = np.abs(local) - self.rect_half
+    def rectangle_distances(self, point: np.ndarray, index: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Signed distance (m) to each box and the outward unit normal at the nearest point
+        (of box ``index`` alone, as 1-element arrays, when given)."""
+        sl = slice(None) if index is None else slice(index, index + 1)
+        centers, cos, sin, half = self.rect_centers[sl], self.rect_cos[sl], self.rect_sin[sl], self.rect_half[sl]
+        d = point - centers
+        local = np.stack([cos * d[:, 0] + sin * d[:, 1], -sin * d[:, 0] + cos * d[:, 1]], axis=1)
+        excess = np.abs(local) - half
         outside = np.maximum(excess, 0.0)
         out_norm = np.hypot(outside[:, 0], outside[:, 1])
         inside = np.minimum(np.max(excess, axis=1), 0.0)
@@ -100,7 +100,7 @@ class MapGeometry:
         n_local[is_out] = (outside * np.sign(local))[is_out] / safe_norm[is_out, None]
         rows = np.nonzero(~is_out)[0]
         n_local[rows, face[rows]] = np.where(local[rows, face[rows]] >= 0.0, 1.0, -1.0)
-        c, s = self.rect_cos, self.rect_sin
+        c, s = cos, sin
         normal = np.stack([c * n_local[:, 0] - s * n_local[:, 1], s * n_local[:, 0] + c * n_local[:, 1]], axis=1)
         return dist, normal
 

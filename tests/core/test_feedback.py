@@ -113,3 +113,43 @@ def test_prf_is_zero_far_from_everything_and_full_in_the_critical_region() -> No
     assert full.vector == pytest.approx([0.0, 3.3])
     nan = prf_force(np.array([np.nan, 1.0]), np.zeros(2), field)
     assert np.all(nan.vector == 0.0)
+
+
+def _prf_reference(field: PRFField, pos: np.ndarray, vel: np.ndarray) -> tuple[float, str, int]:
+    """The PRF choice from the vectorised ``distances`` (risk, kind, index)."""
+    d0 = field.params.prf_d0_m
+    best = (0.0, math.inf, "", -1)
+    for kind, dist in field.distances(pos, vel).items():
+        i = int(np.argmin(dist))
+        risk = float(prf_risk(np.array([dist[i] / d0]))[0]) if dist[i] < d0 else 0.0
+        if risk > best[0] or (risk == best[0] and risk > 0.0 and dist[i] < best[1]):
+            best = (risk, float(dist[i]), kind, i)
+    return best[0], best[2], best[3]
+
+
+@pytest.mark.parametrize("name", ["paper_hallway", "pillar_room", "scatter"])
+def test_compiled_prf_agrees_with_the_vectorised_geometry(name: str) -> None:
+    from companion.geometry import MapGeometry
+    from companion.maps import load_map, scatter_map
+
+    m = scatter_map(400, seed=9) if name == "scatter" else load_map(name)
+    field = prf(m)
+    geometry = MapGeometry.from_map(m)
+    rng = np.random.default_rng(4)
+    assert m.boundary is not None
+    lo = np.array([m.boundary.north_min, m.boundary.east_min])
+    hi = np.array([m.boundary.north_max, m.boundary.east_max])
+    pushed = 0
+    for _ in range(1500):
+        pos = rng.uniform(lo, hi)
+        vel = rng.normal(size=2) * rng.uniform(0.0, 2.0)
+        risk, kind, index = _prf_reference(field, pos, vel)
+        force = prf_force(pos, vel, field)
+        assert force.risk == pytest.approx(risk, abs=1e-12)
+        if risk > 0.0:
+            pushed += 1
+            assert force.source == f"prf: {geometry._label(kind, index)}"
+            assert np.linalg.norm(force.vector) == pytest.approx(min(3.3 * risk, 3.3), rel=1e-9)
+        else:
+            assert np.all(force.vector == 0.0)
+    assert pushed > 100
