@@ -196,17 +196,23 @@ class BarrierSet:
         #: True when every barrier is evaluated every step (small maps).
         self.exhaustive = len(centers) < _EXHAUSTIVE_BELOW
         self._grid = None if self.exhaustive else ObstacleGrid(self.obstacle_ids, centers, bound, exponent)
+        # candidates() answers in this buffer: all wall ids, then the obstacles found
+        self._candidates = np.empty(count, dtype=np.int64)
+        self._candidates[:n_w] = self.wall_ids
+        self._n_walls = n_w
 
     def __len__(self) -> int:
         return len(self.kinds)
 
     def candidates(self, px: float, py: float, reach: float) -> np.ndarray:
         """Ids that may bind: all walls plus each obstacle whose centre is within
-        ``bound + n * reach + 0.5 m`` (n: its super-ellipse exponent, 1 for pillars)."""
+        ``bound + n * reach + 0.5 m`` (n: its super-ellipse exponent, 1 for pillars).
+        A view of a buffer the next call overwrites: use it before calling again."""
         if self._grid is None:
             return self.all_ids
-        near = self._grid.query(px, py, reach, _REACH_MARGIN_M)
-        return np.concatenate((self.wall_ids, near)) if near.size else self.wall_ids
+        n_w = self._n_walls
+        found = self._grid.query_into(px, py, reach, _REACH_MARGIN_M, self._candidates, n_w)
+        return self._candidates[: n_w + found]
 
 
 class CBFFilter:

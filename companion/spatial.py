@@ -35,6 +35,7 @@ class ObstacleGrid:
             cell_m = max(1.0, math.sqrt(area / max(count, 1)) * 2.0)  # ~4 obstacles a cell
         self.cell_m = float(cell_m)
         self.origin = lo - 1e-9
+        self._ox, self._oy = float(self.origin[0]), float(self.origin[1])
         self.shape = (int((hi[0] - lo[0]) // self.cell_m) + 1, int((hi[1] - lo[1]) // self.cell_m) + 1)
         cells = ((self.centers - self.origin) // self.cell_m).astype(np.int64)
         flat = cells[:, 0] * self.shape[1] + cells[:, 1]
@@ -48,12 +49,19 @@ class ObstacleGrid:
 
     def query(self, x: float, y: float, reach: float, margin: float) -> np.ndarray:
         """Ids of obstacles whose centre is within ``bound + factor * reach + margin`` (m)."""
-        n = _query(
-            x, y, reach, margin, self.origin[0], self.origin[1], self.cell_m, self.shape[0], self.shape[1],
-            self.bound_max + self.factor_max * reach + margin, self.starts, self.items, self.centers, self.bounds,
-            self.factors, self.ids, self._out,
-        )  # fmt: skip
+        n = self.query_into(x, y, reach, margin, self._out, 0)
         return self._out[:n].copy()
+
+    def query_into(self, x: float, y: float, reach: float, margin: float, out: np.ndarray, offset: int) -> int:
+        """:meth:`query` writing the ids into ``out[offset:]`` (int64, room for every
+        obstacle); returns how many."""
+        return int(
+            _query(
+                x, y, reach, margin, self._ox, self._oy, self.cell_m, self.shape[0], self.shape[1],
+                self.bound_max + self.factor_max * reach + margin, self.starts, self.items, self.centers,
+                self.bounds, self.factors, self.ids, out, offset,
+            )
+        )  # fmt: skip
 
 
 @njit(cache=True)
@@ -75,6 +83,7 @@ def _query(
     factors: np.ndarray,
     ids: np.ndarray,
     out: np.ndarray,
+    offset: int,
 ) -> int:
     i0 = max(int((x - radius - ox) // cell), 0)
     i1 = min(int((x + radius - ox) // cell), nx - 1)
@@ -90,6 +99,6 @@ def _query(
                 dy = centers[item, 1] - y
                 limit = bounds[item] + factors[item] * reach + margin
                 if dx * dx + dy * dy <= limit * limit:
-                    out[n] = ids[item]
+                    out[offset + n] = ids[item]
                     n += 1
     return n
