@@ -239,9 +239,7 @@ class PRFField:
             d = pos - g.circle_centers[index]
             norm = math.hypot(float(d[0]), float(d[1]))
             return d / norm if norm > 0.0 else np.array([1.0, 0.0])
-        _, normals = g.rectangle_distances(pos, index)
-        n: np.ndarray = normals[0]
-        return n
+        return g.rectangle_normal(index, pos)
 
 
 @njit(cache=True)

@@ -7,6 +7,7 @@ obstacles of a map; positions in NED metres.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -80,11 +81,9 @@ class MapGeometry:
         """Signed distance to each wall (m, positive on the safe side)."""
         return self.wall_normals @ point - self.wall_offsets
 
-    def rectangle_distances(self, point: np.ndarray, index: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Signed distance (m) to each box and the outward unit normal at the nearest point
-        (of box ``index`` alone, as 1-element arrays, when given)."""
-        sl = slice(None) if index is None else slice(index, index + 1)
-        centers, cos, sin, half = self.rect_centers[sl], self.rect_cos[sl], self.rect_sin[sl], self.rect_half[sl]
+    def rectangle_distances(self, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Signed distance (m) to each box and the outward unit normal at the nearest point."""
+        centers, cos, sin, half = self.rect_centers, self.rect_cos, self.rect_sin, self.rect_half
         d = point - centers
         local = np.stack([cos * d[:, 0] + sin * d[:, 1], -sin * d[:, 0] + cos * d[:, 1]], axis=1)
         excess = np.abs(local) - half
@@ -103,6 +102,24 @@ class MapGeometry:
         c, s = cos, sin
         normal = np.stack([c * n_local[:, 0] - s * n_local[:, 1], s * n_local[:, 0] + c * n_local[:, 1]], axis=1)
         return dist, normal
+
+    def rectangle_normal(self, index: int, point: np.ndarray) -> np.ndarray:
+        """Outward unit normal of box ``index`` at its surface point nearest ``point``
+        (the normal of :meth:`rectangle_distances` for one box, in scalar arithmetic)."""
+        c, s = float(self.rect_cos[index]), float(self.rect_sin[index])
+        dx = float(point[0]) - float(self.rect_centers[index, 0])
+        dy = float(point[1]) - float(self.rect_centers[index, 1])
+        lx, ly = c * dx + s * dy, -s * dx + c * dy
+        ex, ey = abs(lx) - float(self.rect_half[index, 0]), abs(ly) - float(self.rect_half[index, 1])
+        ox, oy = max(ex, 0.0), max(ey, 0.0)
+        out_norm = math.hypot(ox, oy)
+        if out_norm > 0.0:
+            nx, ny = ox * float(np.sign(lx)) / out_norm, oy * float(np.sign(ly)) / out_norm
+        elif ex >= ey:
+            nx, ny = (1.0 if lx >= 0.0 else -1.0), 0.0
+        else:
+            nx, ny = 0.0, (1.0 if ly >= 0.0 else -1.0)
+        return np.array((c * nx - s * ny, s * nx + c * ny))
 
     def circle_distances(self, point: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Signed distance (m) to each pillar and the outward unit normal."""

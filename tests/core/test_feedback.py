@@ -153,3 +153,20 @@ def test_compiled_prf_agrees_with_the_vectorised_geometry(name: str) -> None:
         else:
             assert np.all(force.vector == 0.0)
     assert pushed > 100
+
+
+def test_rectangle_normal_matches_the_vectorised_normals() -> None:
+    from companion.geometry import MapGeometry
+    from companion.maps import scatter_map
+
+    g = MapGeometry.from_map(scatter_map(200, seed=3))
+    rng = np.random.default_rng(2)
+    for _ in range(300):
+        point = rng.uniform(-5.0, 60.0, 2)
+        _, normals = g.rectangle_distances(point)
+        for i in rng.integers(0, len(g.rect_cos), 5):
+            np.testing.assert_allclose(g.rectangle_normal(int(i), point), normals[i], atol=1e-12)
+    for i in range(20):  # inside a box: the nearest face
+        point = g.rect_centers[i] + rng.uniform(-0.3, 0.3, 2) * g.rect_half[i].min()
+        _, normals = g.rectangle_distances(point)
+        np.testing.assert_allclose(g.rectangle_normal(i, point), normals[i], atol=1e-12)
