@@ -53,7 +53,7 @@ _EXHAUSTIVE_BELOW = 64
 _ACTIVE_TOL = 1e-6
 _REACH_MARGIN_M = 0.5
 #: Up to this many rows the QP is solved whole; above it, over a working set of rows.
-_DIRECT_ROWS = 8
+_DIRECT_ROWS = 16
 
 
 class FilterStatus(enum.Enum):

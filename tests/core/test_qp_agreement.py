@@ -137,3 +137,21 @@ def test_bound_piqp_instance_matches_the_explicit_call() -> None:
         bound.bind(stage[:2], G_view[:2], h_view)
     with pytest.raises(ValueError, match="Fortran"):
         bound.bind(stage[:2], np.zeros((3, 2)), h_view)
+
+
+def test_working_set_path_gives_the_full_qps_answer(monkeypatch, hallway, states) -> None:
+    """Above _DIRECT_ROWS rows the filter solves over a working set; force that path on
+    every QP state by lowering the threshold and compare with quadprog."""
+    import companion.cbf as cbf
+
+    monkeypatch.setattr(cbf, "_DIRECT_ROWS", 1)
+    f = CBFFilter(hallway)
+    solved = 0
+    for pos, vel, u_ref in states(hallway, 400, seed=23):
+        result = f.solve(pos, vel, u_ref)
+        full, _ = f.problem(pos, vel, u_ref, cull=False)
+        reference = solve_problem(full, "quadprog")
+        assert reference.found and result.status.safe
+        np.testing.assert_allclose(result.u, reference.x, atol=1e-6, rtol=0)
+        solved += result.status is FilterStatus.OPTIMAL and result.row_count > 1
+    assert solved > 100
