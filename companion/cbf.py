@@ -426,7 +426,7 @@ class CBFFilter:
         # Infeasible or failed: least-violating command with one shared slack.
         qps = self._qp_slack.get(m)
         if qps is None:
-            qps = self._qp_slack[m] = PiqpDense(self._slack_P, m, max_iter=200)
+            qps = self._qp_slack[m] = PiqpDense(self._slack_P, m, max_iter=200, equilibrate=True)
         Gs = np.empty((m, 3))
         Gs[:, :2] = G
         Gs[:, 2] = 1.0

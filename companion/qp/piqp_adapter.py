@@ -54,7 +54,9 @@ class PiqpDense:
     ``setup`` once, then ``update``+``solve`` every tick with new q, G, h and bounds.
     """
 
-    def __init__(self, P: np.ndarray, m: int, *, max_iter: int = 60) -> None:
+    def __init__(self, P: np.ndarray, m: int, *, max_iter: int = 60, equilibrate: bool = False) -> None:
+        """``equilibrate``: keep piqp's Ruiz scaling (for badly scaled problems, e.g. a
+        large slack weight); off by default for the filter's unit-normal rows."""
         self.n = int(P.shape[0])
         self.m = int(m)
         self._solver = piqp.DenseSolver()
@@ -65,9 +67,10 @@ class PiqpDense:
         settings.check_duality_gap = True
         settings.eps_duality_gap_abs = 1e-12
         settings.eps_duality_gap_rel = 1e-12
-        # Ruiz equilibration buys nothing for these problems (P = I or diag, CBF rows with
-        # unit normals) and costs ~1.5 us per solve; answers agree with quadprog to 1e-9.
-        settings.preconditioner_iter = 0
+        # Ruiz equilibration buys nothing for the filter's QPs (P = I, CBF rows with unit
+        # normals) and costs ~1.5 us per solve; answers agree with quadprog to 1e-9.
+        if not equilibrate:
+            settings.preconditioner_iter = 0
         self._P = np.asfortranarray(P, dtype=float)
         self._G = np.zeros((self.m, self.n), order="F")
         self._h_u = np.full(self.m, np.inf)
@@ -136,7 +139,7 @@ class PiqpDense:
 
 def solve(problem: Problem) -> Solution:
     """One-shot piqp solve of ``problem``."""
-    instance = PiqpDense(problem.P, problem.m, max_iter=200)
+    instance = PiqpDense(problem.P, problem.m, max_iter=200, equilibrate=True)
     found, status, x, z, iterations = instance.solve(problem.q, problem.G, problem.h, problem.lb, problem.ub)
     x = np.array(x, dtype=float)
     z = np.array(z, dtype=float) if problem.m else np.zeros(0)
