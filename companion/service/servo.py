@@ -228,7 +228,7 @@ class ServoLoop:
         state_age = now - telemetry.received
         if fault is None:
             if not self.link_status.ever_connected:
-                fault = "no telemetry yet"
+                fault = _WAITING_FOR_VEHICLE
             elif not self.link_status.connected or now - self.vehicle_box.last_message > safety.link_timeout_s:
                 fault = "link lost"
             elif not math.isfinite(telemetry.position[0]):
@@ -255,7 +255,9 @@ class ServoLoop:
         engaged = self.engagement.update(fault, in_dead_zone)
         kind = _fault_kind(fault)
         if kind != self._last_fault:
-            if fault is not None:
+            if fault == _WAITING_FOR_VEHICLE:  # start-up, not a failure: held safe, not counted
+                self._event(now, "info", "waiting for vehicle telemetry (force zero, no setpoints flown)")
+            elif fault is not None:
                 self.stats.faults[kind or "fault"] += 1
                 self._event(now, "error", f"fault: {fault}")
             elif self._last_fault is not None:
@@ -302,6 +304,10 @@ class ServoLoop:
             return  # the asyncio side is hung: let systemd kill us
         self.notifier.watchdog()
         self._last_watchdog = now
+
+
+#: The fault state before the vehicle link has ever delivered telemetry.
+_WAITING_FOR_VEHICLE = "no telemetry yet"
 
 
 def _fault_kind(fault: str | None) -> str | None:

@@ -112,3 +112,24 @@ def test_a_late_tick_is_a_stall_fault(hallway) -> None:
         assert not commands.get().engaged
     finally:
         device.close()
+
+
+def test_waiting_for_the_first_telemetry_is_held_safe_but_not_counted_as_a_fault(hallway) -> None:
+    loop, device, hand, box, commands, link, clock = make(hallway)
+    link.connected = link.ever_connected = False
+    try:
+        hand.target = (0.0, 0.0, -0.03)  # pushing forward while the vehicle is not there yet
+        record = run(loop, box, clock, 50, fresh_state=False)
+        assert record.fault == "no telemetry yet" and not record.engaged
+        assert record.force_device == (0.0, 0.0, 0.0) and not commands.get().engaged
+        assert not loop.stats.faults
+        assert [e for e in loop.events if e[1] == "error"] == []
+        assert any("waiting for vehicle telemetry" in e[2] for e in loop.events)
+        link.connected = link.ever_connected = True
+        record = run(loop, box, clock, 50)
+        assert record.fault is None and not record.engaged  # still pushing: no engagement
+        hand.target = (0.0, 0.0, 0.0)
+        record = run(loop, box, clock, 300)
+        assert record.engaged  # back in the dead-zone: flying
+    finally:
+        device.close()
