@@ -140,17 +140,22 @@ def test_error_frames_are_counted_and_a_storm_is_a_fault_with_reconnect(
     assert host.safety_phase == "waiting"
 
 
-def test_bus_off_zeroes_the_force_and_reconnects(host: CanDevice, emulator: JoystickEmulator) -> None:
+def engage_and_push(host: CanDevice, emulator: JoystickEmulator, force: tuple[float, float, float]) -> None:
+    """Let the host engage with zero force, then command ``force`` until the device applies it."""
     for _ in bounded():
         host.command_force(ZERO)
         host.read(timeout=0.5)
         if host.safety_phase == "engaged":
             break
     for _ in bounded():
-        host.command_force((0.9, 0.0, 0.0))
+        host.command_force(force)
         host.read(timeout=0.5)
-        if emulator.applied_force == pytest.approx((0.9, 0.0, 0.0), abs=2e-3):
+        if emulator.applied_force == pytest.approx(force, abs=2e-3):
             break
+
+
+def test_bus_off_zeroes_the_force_and_reconnects(host: CanDevice, emulator: JoystickEmulator) -> None:
+    engage_and_push(host, emulator, (0.9, 0.0, 0.0))
     emulator.bus_off()
     with pytest.raises(BusOffError):
         for _ in bounded(5000):
@@ -199,16 +204,7 @@ def test_lost_heartbeat_is_a_disconnect_and_the_link_comes_back(
 def test_device_side_watchdog_zeroes_when_the_host_goes_silent(
     host: CanDevice, emulator: JoystickEmulator
 ) -> None:
-    for _ in bounded():
-        host.command_force(ZERO)
-        host.read(timeout=0.5)
-        if host.safety_phase == "engaged":
-            break
-    for _ in bounded():
-        host.command_force((0.5, 0.0, 0.0))
-        host.read(timeout=0.5)
-        if emulator.applied_force == pytest.approx((0.5, 0.0, 0.0), abs=2e-3):
-            break
+    engage_and_push(host, emulator, (0.5, 0.0, 0.0))
     trips = emulator.watchdog_trips
     # The host neither commands nor reads: only the device can zero the force.
     assert wait_for(lambda: emulator.applied_force == ZERO)
