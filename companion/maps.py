@@ -64,11 +64,14 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from companion.errors import MapError
+
+if TYPE_CHECKING:
+    from companion.geometry import Contact
 
 __all__ = [
     "Boundary",
@@ -189,13 +192,17 @@ class Map:
 
     def clearance(self, point: Sequence[float] | np.ndarray) -> float:
         """Distance (m) from ``point`` to the nearest solid surface; negative inside one."""
+        return float(self.nearest(point).distance)
+
+    def nearest(self, point: Sequence[float] | np.ndarray) -> Contact:
+        """The nearest solid surface to ``point`` (exact geometry): distance, normal, label."""
         from companion.geometry import MapGeometry
 
         geometry = self._cache.get("geometry")
         if geometry is None:
             geometry = MapGeometry.from_map(self)
             self._cache["geometry"] = geometry
-        return float(geometry.nearest(np.asarray(point, dtype=float)).distance)
+        return geometry.nearest(np.asarray(point, dtype=float))
 
 
 # --------------------------------------------------------------------------------------

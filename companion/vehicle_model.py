@@ -1,0 +1,218 @@
+"""The autopilot's closed velocity loop as the service sees it, and what follows from it.
+
+The CBF (:mod:`companion.cbf`) is written for a double integrator, x'' = u. A real
+autopilot flying velocity setpoints is not one: it follows a setpoint with a lag and a
+dead time, seen from the companion computer as (per horizontal axis)
+
+    v(t)' = (v_sp(t - delay) - v(t)) / tau            first order plus dead time (FOPDT)
+
+where ``delay`` covers the MAVLink uplink, the autopilot's attitude loop and the
+telemetry downlink, and ``tau`` the velocity loop itself. Two things make the CBF hold for
+that model rather than for the ideal one:
+
+- **prediction**: the setpoints sent in the last ``delay`` seconds have not yet shown in
+  the telemetry, and the setpoint sent now acts ``delay`` from now. So the filter is run
+  on the state predicted ``delay`` ahead under the setpoints already sent
+  (:meth:`SetpointHistory.predict`), a Smith predictor for the FOPDT;
+- **realisation**: to get an acceleration u from the loop, send v_sp = v + tau u
+  (:func:`velocity_for_acceleration`), not v + horizon u with an arbitrary horizon.
+
+:func:`fit_velocity_response` identifies ``tau``, ``delay`` and the steady-state gain
+from a flight's setpoints and telemetry (``haptic-cbf identify`` flies the steps).
+
+:func:`estimator_margin` turns the estimator's reported accuracy into CBF margin: a
+position error of sigma_p needs sigma_p of margin, and a velocity bias of sigma_v (the
+filter then settles with the *estimated* velocity sigma_v off the true one) leaves the
+vehicle 2 sigma_v / p inside a second-order barrier with gain p.
+
+Pure: arrays and floats in, arrays and floats out; no clocks, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = [
+    "SetpointHistory",
+    "VelocityFit",
+    "VelocityResponse",
+    "estimator_margin",
+    "fit_velocity_response",
+    "velocity_for_acceleration",
+]
+
+
+@dataclass(frozen=True, slots=True)
+class VelocityResponse:
+    """FOPDT closed velocity loop: time constant ``tau_s`` (s) and dead time ``delay_s`` (s)."""
+
+    tau_s: float = 0.5
+    delay_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.tau_s) and 0.01 <= self.tau_s <= 10.0):
+            raise ValueError(f"tau_s must be in [0.01, 10] s, got {self.tau_s!r}")
+        if not (math.isfinite(self.delay_s) and 0.0 <= self.delay_s <= 2.0):
+            raise ValueError(f"delay_s must be in [0, 2] s, got {self.delay_s!r}")
+
+
+def velocity_for_acceleration(v: float, u: float, response: VelocityResponse) -> float:
+    """The setpoint (m/s) that makes the FOPDT loop accelerate at ``u`` (m/s^2) from ``v`` (m/s)."""
+    return v + response.tau_s * u
+
+
+class SetpointHistory:
+    """The horizontal velocity setpoints sent recently (map frame, m/s), newest last, in a
+    fixed ring of ``capacity`` entries; times are the caller's clock (s)."""
+
+    def __init__(self, capacity: int = 512) -> None:
+        self.capacity = int(capacity)
+        self._t = np.full(self.capacity, -math.inf)
+        self._vn = np.zeros(self.capacity)
+        self._ve = np.zeros(self.capacity)
+        self._count = 0
+
+    def clear(self) -> None:
+        self._t[:] = -math.inf
+        self._count = 0
+
+    def record(self, t: float, vn: float, ve: float) -> None:
+        """The setpoint (vn, ve) m/s was decided at ``t`` s (non-decreasing times)."""
+        i = self._count % self.capacity
+        self._t[i] = t
+        self._vn[i] = vn
+        self._ve[i] = ve
+        self._count += 1
+
+    def _after(self, t_from: float, t_until: float) -> tuple[tuple[float, float] | None, list[tuple[float, float, float]]]:
+        """The setpoint in force at ``t_from`` (None if none was recorded by then), and the
+        ones decided after it up to ``t_until``, as (t, vn, ve) oldest first."""
+        n = min(self._count, self.capacity)
+        initial: tuple[float, float] | None = None
+        later: list[tuple[float, float, float]] = []
+        for j in range(self._count - n, self._count):
+            i = j % self.capacity
+            ti = float(self._t[i])
+            if ti <= t_from:
+                initial = (float(self._vn[i]), float(self._ve[i]))
+            elif ti <= t_until:
+                later.append((ti, float(self._vn[i]), float(self._ve[i])))
+        return initial, later
+
+    def predict(
+        self,
+        position: tuple[float, float],
+        velocity: tuple[float, float],
+        t_measured: float,
+        t_target: float,
+        response: VelocityResponse,
+    ) -> tuple[tuple[float, float], tuple[float, float]]:
+        """Position (m) and velocity (m/s) at ``t_target`` from a measurement at ``t_measured``,
+        under the FOPDT ``response`` driven by the setpoints recorded here, each acting
+        ``delay`` after it was decided (with none recorded, the velocity is held).
+
+        Exact for piecewise-constant setpoints: over a span dt with setpoint c,
+        v <- c + (v - c) e^(-dt/tau), p <- p + c dt + (v - c) tau (1 - e^(-dt/tau)).
+        """
+        pn, pe = position
+        vn, ve = velocity
+        if not (t_target > t_measured):
+            return (pn, pe), (vn, ve)
+        tau, delay = response.tau_s, response.delay_s
+        initial, later = self._after(t_measured - delay, t_target - delay)
+        cn, ce = initial if initial is not None else (vn, ve)
+        t = t_measured
+        for t_decided, next_n, next_e in [*later, (t_target - delay, math.nan, math.nan)]:
+            dt = t_decided + delay - t
+            if dt > 0.0:
+                decay = math.exp(-dt / tau)
+                grow = tau * (1.0 - decay)
+                pn += cn * dt + (vn - cn) * grow
+                pe += ce * dt + (ve - ce) * grow
+                vn = cn + (vn - cn) * decay
+                ve = ce + (ve - ce) * decay
+                t += dt
+            cn, ce = next_n, next_e
+        return (pn, pe), (vn, ve)
+
+
+@dataclass(frozen=True, slots=True)
+class VelocityFit:
+    """An identified FOPDT: ``response``, steady-state ``gain``, RMS error (m/s) of the fit,
+    the number of steps it used, and ``overshoot`` (fraction of the step, measured)."""
+
+    response: VelocityResponse
+    gain: float
+    rms: float
+    steps: int
+    overshoot: float
+
+
+def fit_velocity_response(
+    t: np.ndarray,
+    setpoint: np.ndarray,
+    velocity: np.ndarray,
+    *,
+    window_s: float = 2.5,
+    max_delay_s: float = 0.6,
+    dt: float = 0.01,
+) -> VelocityFit:
+    """Identify K, tau and delay of K e^(-delay s) / (tau s + 1) from one axis of a flight:
+    setpoint and measured velocity (m/s) at times ``t`` (s, increasing). Uses the
+    ``window_s`` after every setpoint step of at least 0.3 m/s, simulated from the measured
+    velocity at the step, jointly over all steps (grid over delay, least squares in K, tau)."""
+    t = np.asarray(t, dtype=float)
+    sp = np.asarray(setpoint, dtype=float)
+    v = np.asarray(velocity, dtype=float)
+    if not (t.ndim == sp.ndim == v.ndim == 1 and len(t) == len(sp) == len(v) and len(t) > 10):
+        raise ValueError("t, setpoint and velocity must be 1-D arrays of one length (> 10 samples)")
+    if not (np.all(np.isfinite(t)) and np.all(np.isfinite(sp)) and np.all(np.isfinite(v))):
+        raise ValueError("t, setpoint and velocity must be finite")
+    grid = np.arange(t[0], t[-1], dt)
+    spg = sp[np.clip(np.searchsorted(t, grid, side="right") - 1, 0, len(t) - 1)]  # held between samples
+    vg = np.interp(grid, t, v)
+    jumps = np.flatnonzero(np.abs(np.diff(spg)) >= 0.3) + 1
+    n_win = round(window_s / dt)
+    n_pre = round(max_delay_s / dt) + 1
+    windows = [j for j in jumps if n_pre <= j and j + n_win <= len(grid)]
+    if not windows:
+        raise ValueError("no setpoint step of >= 0.3 m/s with a full window in the data")
+    overshoots = []
+    for j in windows:
+        step = spg[j] - spg[j - 1]
+        beyond = (vg[j : j + n_win] - spg[j]) * math.copysign(1.0, step)  # > 0: past the new setpoint
+        overshoots.append(max(0.0, float(beyond.max()) / abs(step)))
+
+    from scipy.optimize import least_squares
+    from scipy.signal import lfilter
+
+    def residuals(params: np.ndarray, lag: int) -> np.ndarray:
+        gain, tau = float(params[0]), float(params[1])
+        a = math.exp(-dt / tau)
+        out = []
+        for j in windows:  # x[i] = a x[i-1] + (1 - a) K cmd[i], from the measured v at the step
+            cmd = spg[j - lag : j - lag + n_win]
+            sim, _ = lfilter([(1.0 - a) * gain], [1.0, -a], cmd, zi=[a * vg[j]])
+            out.append(sim - vg[j : j + n_win])
+        return np.concatenate(out)
+
+    best: tuple[float, float, float, int] | None = None
+    for lag in range(0, n_pre):
+        fit = least_squares(residuals, [1.0, 0.5], bounds=([0.3, 0.02], [1.5, 5.0]), args=(lag,))
+        err = float(np.sqrt(np.mean(fit.fun**2)))
+        if best is None or err < best[0]:
+            best = (err, float(fit.x[0]), float(fit.x[1]), lag)
+    assert best is not None
+    err, gain, tau, lag = best
+    return VelocityFit(VelocityResponse(tau, lag * dt), gain, err, len(windows), float(np.median(overshoots)))
+
+
+def estimator_margin(position_sigma_m: float, velocity_sigma_mps: float, p: float, k_sigma: float = 2.0) -> float:
+    """CBF margin (m) for an estimator that reports 1-sigma horizontal position and velocity
+    accuracy: k (sigma_p + 2 sigma_v / p). Non-finite accuracy (not reported) gives inf."""
+    if not (math.isfinite(position_sigma_m) and math.isfinite(velocity_sigma_mps)):
+        return math.inf
+    return k_sigma * (max(position_sigma_m, 0.0) + 2.0 * max(velocity_sigma_mps, 0.0) / p)
