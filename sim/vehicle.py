@@ -18,6 +18,23 @@ Inner loop (per horizontal / vertical axis group, like PX4's ``mc_pos_control``)
     a    limited to max_acc_xy (norm) and [-max_acc_up, max_acc_down]
     v   += a dt ;  p += v dt                (semi-implicit Euler)
 
+Realism, all opt-in (the defaults give exactly the loop above, which the study uses):
+
+* ``vel_delay_s``: a dead time; each setpoint takes effect that long after it was given
+  (a ring buffer of timed setpoints: MAVLink uplink, attitude and thrust response);
+* ``vel_i_xy`` and ``drag_xy``: a PI horizontal velocity loop, ``a = (v_sp - v)/tau + I``,
+  ``I' = vel_i_xy (v_sp - v)``, flying against linear drag ``-drag_xy v`` on the *true*
+  velocity: the steady gain is ``1 / (1 + drag_xy tau)`` for a few seconds and creeps to 1
+  as the integrator fills (PX4's MPC_XY_VEL_P/I_ACC against SIH's drag);
+* ``shape_accel_xy`` / ``shape_jerk_xy``: the horizontal velocity setpoint first goes
+  through a jerk- and acceleration-limited shaper (a square-root controller on the
+  velocity error, gain jerk/accel, acceleration limited, then its change jerk-limited),
+  whose velocity and acceleration the loop then tracks (feed-forward), as ArduCopter's
+  position controller shapes a GUIDED velocity step (autopilot_facts 15.1);
+* the estimate: :meth:`Vehicle.set_estimate_error` gives the error of the autopilot's
+  state estimate (map frame); the loops then track the *estimate* (truth + error), so the
+  true vehicle drifts by the error, as a real one does (:mod:`sim.estimator`).
+
 Collisions (the paper's "light contact keeps flying, hard hit loses flight"): after each
 integration step the nearest surface is found; if the disk overlaps it (clearance < r)
 the normal speed into the surface is checked. Above ``crash_speed`` it is a crash: the
@@ -39,6 +56,7 @@ from __future__ import annotations
 
 import math
 from array import array
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
@@ -96,6 +114,11 @@ class VehicleParams:
     crash_speed: float = 1.0  # SIM_CRASH_SPD, see module docstring
     contact_tolerance: float = 1e-3
     fixed_altitude: float | None = None
+    vel_delay_s: float = 0.0  # setpoint dead time (s), 0: none
+    vel_i_xy: float = 0.0  # horizontal velocity-loop integral gain (1/s^2), 0: P only
+    drag_xy: float = 0.0  # linear horizontal drag on the true velocity (1/s), 0: none
+    shape_accel_xy: float = 0.0  # velocity-setpoint shaper: max acceleration (m/s^2), 0: off
+    shape_jerk_xy: float = 0.0  # velocity-setpoint shaper: max jerk (m/s^3)
 
     def __post_init__(self) -> None:
         for name in (
@@ -112,6 +135,14 @@ class VehicleParams:
             raise EmulatorConfigError(
                 f"VehicleParams.fixed_altitude must be None or > 0 m, got {self.fixed_altitude!r}"
             )
+        for name in ("vel_delay_s", "vel_i_xy", "drag_xy", "shape_accel_xy", "shape_jerk_xy"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0.0):
+                raise EmulatorConfigError(f"VehicleParams.{name} must be a finite number >= 0, got {value!r}")
+        if self.vel_delay_s > 2.0:
+            raise EmulatorConfigError(f"VehicleParams.vel_delay_s must be <= 2 s, got {self.vel_delay_s!r}")
+        if self.shape_accel_xy > 0.0 and not self.shape_jerk_xy > 0.0:
+            raise EmulatorConfigError("VehicleParams.shape_jerk_xy must be > 0 when shape_accel_xy is set")
 
 
 @dataclass(frozen=True)
@@ -211,7 +242,11 @@ _T, _N, _E, _D, _VN, _VE, _VD, _AN, _AE, _AD, _YAW, _YAW_RATE = range(12)
 _ARMED, _ON_GROUND, _IN_CONTACT, _CRASHED, _CONTACT_TIME, _CONTACT_EVENTS, _CLEARANCE = range(12, 19)
 _SP_VN, _SP_VE, _SP_VD, _SP_YAW_RATE = range(19, 23)
 _CRASH_N, _CRASH_E, _CRASH_SPEED, _CRASH_KIND, _CRASH_INDEX = range(23, 28)
-_STATE_SIZE = 28
+# estimate error (estimate - truth, map frame): position, velocity
+_EPN, _EPE, _EPD, _EVN, _EVE, _EVD = range(28, 34)
+# velocity-loop integrator (m/s^2) and the shaper's velocity (m/s) and acceleration (m/s^2)
+_I_N, _I_E, _VDES_N, _VDES_E, _ADES_N, _ADES_E = range(34, 40)
+_STATE_SIZE = 40
 #: What the kernels take for state, setpoint and parameters (numba reads both in place).
 FloatBuffer = np.ndarray | array
 # Setpoint slots: position (3), velocity (3), acceleration (3), yaw, yaw rate; NaN = unset.
@@ -220,12 +255,14 @@ _SETPOINT_SIZE = 11
 _PARAM_FIELDS = (
     "vel_tau_xy", "vel_tau_z", "pos_gain_xy", "pos_gain_z", "max_vel_xy", "max_vel_up", "max_vel_down",
     "max_acc_xy", "max_acc_up", "max_acc_down", "yaw_gain", "max_yaw_rate", "crash_speed", "contact_tolerance",
-    "fixed_altitude",
+    "fixed_altitude", "vel_i_xy", "drag_xy", "shape_accel_xy", "shape_jerk_xy",
 )  # fmt: skip
 (
     _P_TAU_XY, _P_TAU_Z, _P_KP_XY, _P_KP_Z, _P_VMAX_XY, _P_VMAX_UP, _P_VMAX_DN, _P_AMAX_XY, _P_AMAX_UP,
-    _P_AMAX_DN, _P_YAW_GAIN, _P_YAW_RATE_MAX, _P_CRASH_SPEED, _P_CONTACT_TOL, _P_FIXED_ALT, _P_RADIUS,
-) = range(16)  # fmt: skip
+    _P_AMAX_DN, _P_YAW_GAIN, _P_YAW_RATE_MAX, _P_CRASH_SPEED, _P_CONTACT_TOL, _P_FIXED_ALT, _P_KI_XY,
+    _P_DRAG_XY, _P_SHAPE_ACC, _P_SHAPE_JERK, _P_RADIUS,
+) = range(20)  # fmt: skip
+_PARAM_SIZE = 20
 #: step() result: the vehicle crashed in this step (details in the _CRASH_* slots)
 STEP_CRASHED = 1
 
@@ -236,8 +273,47 @@ def _wrap_pi(angle: float) -> float:
 
 
 @njit(cache=True)
+def _shape(x: FloatBuffer, vn_sp: float, ve_sp: float, amax: float, jmax: float, dt: float) -> None:
+    """Advance the velocity shaper (module docstring) one step towards (vn_sp, ve_sp)."""
+    en = vn_sp - x[_VDES_N]
+    ee = ve_sp - x[_VDES_E]
+    err = math.hypot(en, ee)
+    tn = te = 0.0
+    if err > 0.0:
+        k = jmax / amax  # 1/s: the linear gain near the target
+        linear = jmax / (k * k)  # m/s: below this error the controller is linear
+        mag = k * err if err <= linear else math.sqrt(2.0 * jmax * (err - 0.5 * linear))
+        mag = min(mag, amax, err / dt)
+        tn = en / err * mag
+        te = ee / err * mag
+    dn = tn - x[_ADES_N]
+    de = te - x[_ADES_E]
+    d = math.hypot(dn, de)
+    lim = jmax * dt
+    if d > lim:
+        dn *= lim / d
+        de *= lim / d
+    x[_ADES_N] += dn
+    x[_ADES_E] += de
+    x[_VDES_N] += x[_ADES_N] * dt
+    x[_VDES_E] += x[_ADES_E] * dt
+
+
+@njit(cache=True)
+def _reset_loop(x: FloatBuffer) -> None:
+    """Integrator and shaper back to rest at the current (estimated) velocity."""
+    x[_I_N] = 0.0
+    x[_I_E] = 0.0
+    x[_VDES_N] = x[_VN] + x[_EVN]
+    x[_VDES_E] = x[_VE] + x[_EVE]
+    x[_ADES_N] = 0.0
+    x[_ADES_E] = 0.0
+
+
+@njit(cache=True)
 def _control(x: FloatBuffer, sp: FloatBuffer, prm: FloatBuffer, dt: float) -> None:
-    """The inner loop (module docstring): setpoint -> acceleration and yaw rate, in x."""
+    """The inner loop (module docstring): setpoint -> acceleration and yaw rate, in x.
+    The loop sees the estimate (truth + the _EP*/_EV* slots) where those are non-zero."""
     pn, pe, pd = sp[0], sp[1], sp[2]
     vn_ff, ve_ff, vd_ff = sp[3], sp[4], sp[5]
     an_ff, ae_ff, ad_ff = sp[6], sp[7], sp[8]
@@ -245,11 +321,18 @@ def _control(x: FloatBuffer, sp: FloatBuffer, prm: FloatBuffer, dt: float) -> No
     fixed = prm[_P_FIXED_ALT]
     if fixed == fixed and not on_ground:
         pd, vd_ff, ad_ff = -fixed, 0.0, 0.0
+    # the estimate (written so that zero error leaves the truth exactly as it is)
+    n_est = x[_N] if x[_EPN] == 0.0 else x[_N] + x[_EPN]
+    e_est = x[_E] if x[_EPE] == 0.0 else x[_E] + x[_EPE]
+    d_est = x[_D] if x[_EPD] == 0.0 else x[_D] + x[_EPD]
+    vn_est = x[_VN] if x[_EVN] == 0.0 else x[_VN] + x[_EVN]
+    ve_est = x[_VE] if x[_EVE] == 0.0 else x[_VE] + x[_EVE]
+    vd_est = x[_VD] if x[_EVD] == 0.0 else x[_VD] + x[_EVD]
     # horizontal
     acc_only_xy = False
     if pn == pn and pe == pe:
-        vn_sp = prm[_P_KP_XY] * (pn - x[_N]) + (vn_ff if vn_ff == vn_ff else 0.0)
-        ve_sp = prm[_P_KP_XY] * (pe - x[_E]) + (ve_ff if ve_ff == ve_ff else 0.0)
+        vn_sp = prm[_P_KP_XY] * (pn - n_est) + (vn_ff if vn_ff == vn_ff else 0.0)
+        ve_sp = prm[_P_KP_XY] * (pe - e_est) + (ve_ff if ve_ff == ve_ff else 0.0)
     elif vn_ff == vn_ff and ve_ff == ve_ff:
         vn_sp, ve_sp = vn_ff, ve_ff
     elif an_ff == an_ff and ae_ff == ae_ff:
@@ -262,20 +345,42 @@ def _control(x: FloatBuffer, sp: FloatBuffer, prm: FloatBuffer, dt: float) -> No
         k = prm[_P_VMAX_XY] / speed
         vn_sp *= k
         ve_sp *= k
+    shaping = prm[_P_SHAPE_ACC] > 0.0
+    realistic = shaping or prm[_P_KI_XY] > 0.0
+    if realistic and on_ground:
+        _reset_loop(x)
     if acc_only_xy:
         an, ae = an_ff, ae_ff
+    elif not realistic:
+        tau = max(prm[_P_TAU_XY], dt)
+        an = (vn_sp - vn_est) / tau + (an_ff if an_ff == an_ff else 0.0)
+        ae = (ve_sp - ve_est) / tau + (ae_ff if ae_ff == ae_ff else 0.0)
     else:
         tau = max(prm[_P_TAU_XY], dt)
-        an = (vn_sp - x[_VN]) / tau + (an_ff if an_ff == an_ff else 0.0)
-        ae = (ve_sp - x[_VE]) / tau + (ae_ff if ae_ff == ae_ff else 0.0)
+        tn, te, ffn, ffe = vn_sp, ve_sp, 0.0, 0.0
+        if shaping and not on_ground:
+            _shape(x, vn_sp, ve_sp, prm[_P_SHAPE_ACC], prm[_P_SHAPE_JERK], dt)
+            tn, te, ffn, ffe = x[_VDES_N], x[_VDES_E], x[_ADES_N], x[_ADES_E]
+        errn = tn - vn_est
+        erre = te - ve_est
+        an = errn / tau + x[_I_N] + ffn + (an_ff if an_ff == an_ff else 0.0)
+        ae = erre / tau + x[_I_E] + ffe + (ae_ff if ae_ff == ae_ff else 0.0)
+        ki = prm[_P_KI_XY]
+        if ki > 0.0 and not on_ground and math.hypot(an, ae) < prm[_P_AMAX_XY]:  # no wind-up when saturated
+            x[_I_N] += ki * errn * dt
+            x[_I_E] += ki * erre * dt
     acc = math.hypot(an, ae)
     if acc > prm[_P_AMAX_XY]:
         k = prm[_P_AMAX_XY] / acc
         an *= k
         ae *= k
+    drag = prm[_P_DRAG_XY]
+    if drag > 0.0:
+        an -= drag * x[_VN]
+        ae -= drag * x[_VE]
     # vertical
     if pd == pd:
-        vd_sp = prm[_P_KP_Z] * (pd - x[_D]) + (vd_ff if vd_ff == vd_ff else 0.0)
+        vd_sp = prm[_P_KP_Z] * (pd - d_est) + (vd_ff if vd_ff == vd_ff else 0.0)
     elif vd_ff == vd_ff:
         vd_sp = vd_ff
     else:
@@ -284,7 +389,7 @@ def _control(x: FloatBuffer, sp: FloatBuffer, prm: FloatBuffer, dt: float) -> No
     if pd != pd and vd_ff != vd_ff and ad_ff == ad_ff:
         ad = ad_ff
     else:
-        ad = (vd_sp - x[_VD]) / max(prm[_P_TAU_Z], dt) + (ad_ff if ad_ff == ad_ff else 0.0)
+        ad = (vd_sp - vd_est) / max(prm[_P_TAU_Z], dt) + (ad_ff if ad_ff == ad_ff else 0.0)
     ad = min(max(ad, -prm[_P_AMAX_UP]), prm[_P_AMAX_DN])
     # yaw
     yaw_sp, yaw_rate_sp = sp[9], sp[10]
@@ -328,6 +433,8 @@ def _step_kernel(
         x[_AN] = 0.0
         x[_AE] = 0.0
         x[_AD] = 0.0 if x[_ON_GROUND] != 0.0 else GRAVITY
+        if prm[_P_SHAPE_ACC] > 0.0 or prm[_P_KI_XY] > 0.0:
+            _reset_loop(x)
     x[_VN] += x[_AN] * dt
     x[_VE] += x[_AE] * dt
     x[_VD] += x[_AD] * dt
@@ -456,7 +563,9 @@ class Vehicle:
         self.radius = float(radius)
         self._x = array("d", bytes(8 * _STATE_SIZE))
         self._sp = array("d", [_NAN] * _SETPOINT_SIZE)
-        self._prm = array("d", bytes(8 * 16))
+        self._prm = array("d", bytes(8 * _PARAM_SIZE))
+        #: setpoints given but not yet in force (vel_delay_s > 0): (due time s, setpoint)
+        self._delayed: deque[tuple[float, Setpoint]] = deque()
         self._map_arrays = (
             (True, collision.walls, collision.rects, collision.circles, collision.cell_start,
              collision.cell_items, collision.grid)
@@ -513,7 +622,8 @@ class Vehicle:
         self.on_ground = not self._start_airborne
         self.crash: CrashReport | None = None
         self.clearance = math.inf
-        self.setpoint = Setpoint.hold(self.n, self.e, self.d, self.yaw)
+        self._delayed.clear()
+        self._apply_setpoint(Setpoint.hold(self.n, self.e, self.d, self.yaw))
         self.setpoint_count = 0
         self._setpoints_at_last_row = 0
         self.ground_truth = GroundTruth(self._record_interval)
@@ -553,6 +663,10 @@ class Vehicle:
     @params.setter
     def params(self, value: VehicleParams) -> None:
         self._params = value
+        if value.vel_delay_s <= 0.0 and getattr(self, "_delayed", None):
+            latest = self._setpoint
+            self._delayed.clear()
+            self._apply_setpoint(latest)  # no dead time any more: the last one holds now
         prm = self._prm
         for i, name in enumerate(_PARAM_FIELDS):
             v = getattr(value, name)
@@ -561,15 +675,48 @@ class Vehicle:
 
     @property
     def setpoint(self) -> Setpoint:
-        """The setpoint the inner loop tracks."""
+        """The setpoint last given (in force now, or after ``params.vel_delay_s``)."""
         return self._setpoint
 
     @setpoint.setter
     def setpoint(self, value: Setpoint) -> None:
+        delay = self._params.vel_delay_s
+        if delay > 0.0:
+            self._setpoint = value
+            self._delayed.append((self._x[_T] + delay, value))
+            if len(self._delayed) > 65536:  # bounded: the oldest take effect early
+                self._apply_setpoint(self._delayed.popleft()[1])
+                self._setpoint = value
+        else:
+            self._apply_setpoint(value)
+
+    @property
+    def active_setpoint(self) -> Setpoint:
+        """The setpoint the inner loop tracks now."""
+        return self._active
+
+    def _apply_setpoint(self, value: Setpoint) -> None:
         self._setpoint = value
+        self._active = value
         self._sp[0:9] = array("d", (*value.position, *value.velocity, *value.acceleration))
         self._sp[9] = value.yaw
         self._sp[10] = value.yaw_rate
+
+    def set_estimate_error(self, position: tuple[float, float, float], velocity: tuple[float, float, float]) -> None:
+        """The state estimate's error (estimate - truth; map frame, m and m/s) that the
+        loops fly on from the next step (see module docstring)."""
+        x = self._x
+        x[_EPN], x[_EPE], x[_EPD] = position
+        x[_EVN], x[_EVE], x[_EVD] = velocity
+
+    def estimate(self) -> tuple[float, float, float, float, float, float]:
+        """The loops' view: (north, east, down) m and (v_north, v_east, v_down) m/s of the
+        estimate, in the map frame (truth + :meth:`set_estimate_error`)."""
+        x = self._x
+        return (
+            x[_N] + x[_EPN], x[_E] + x[_EPE], x[_D] + x[_EPD],
+            x[_VN] + x[_EVN], x[_VE] + x[_EVE], x[_VD] + x[_EVD],
+        )  # fmt: skip
 
     @property
     def crashed(self) -> bool:
@@ -619,6 +766,13 @@ class Vehicle:
     # ------------------------------------------------------------------- step
     def step(self, dt: float) -> None:
         """Advance the physics by ``dt`` seconds (> 0)."""
+        delayed = self._delayed
+        if delayed:
+            now = self._x[_T] + 1e-12
+            latest = self._setpoint
+            while delayed and delayed[0][0] <= now:
+                self._apply_setpoint(delayed.popleft()[1])
+            self._setpoint = latest
         if _step_kernel(self._x, self._sp, self._prm, dt, *self._map_arrays) == STEP_CRASHED:
             x = self._x
             assert self.collision is not None

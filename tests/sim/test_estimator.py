@@ -1,0 +1,110 @@
+"""sim.estimator: the error model is seeded, has the profile's statistics, and resets."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sim.errors import EmulatorConfigError
+from sim.estimator import PROFILES, EstimatorModel, EstimatorProfile, estimator_profile
+
+DT = 0.01
+
+
+def run(model: EstimatorModel, seconds: float) -> tuple[np.ndarray, np.ndarray]:
+    pos, vel = [], []
+    for _ in range(round(seconds / DT)):
+        model.step(DT)
+        pos.append(list(model.pos_error))
+        vel.append(list(model.vel_error))
+    return np.array(pos), np.array(vel)
+
+
+def correlation_time(x: np.ndarray) -> float:
+    z = x - x.mean()
+    acf = np.correlate(z, z, "full")[len(z) - 1 :] / (z.var() * len(z))
+    return float(np.argmax(acf < 1 / math.e)) * DT
+
+
+def test_ideal_is_exactly_zero() -> None:
+    m = EstimatorModel("ideal", seed=3)
+    pos, vel = run(m, 10.0)
+    assert not m.active and not pos.any() and not vel.any() and m.reset_count == 0
+    assert m.sample_noise() == (0.0,) * 6
+
+
+def test_same_seed_same_errors_other_seed_other_errors() -> None:
+    a, b, c = (EstimatorModel("gps-sih", seed=s) for s in (1, 1, 2))
+    pa, _ = run(a, 5.0)
+    pb, _ = run(b, 5.0)
+    pc, _ = run(c, 5.0)
+    assert np.array_equal(pa, pb)
+    assert not np.allclose(pa, pc)
+
+
+def test_reporting_noise_does_not_change_the_error_process() -> None:
+    """Telemetry samples draw from their own generator: how often one asks does not matter."""
+    a, b = EstimatorModel("vision", seed=5), EstimatorModel("vision", seed=5)
+    for i in range(500):
+        a.step(DT)
+        b.step(DT)
+        if i % 3 == 0:
+            b.sample_noise()
+    assert a.pos_error == b.pos_error and a.vel_error == b.vel_error
+
+
+def test_gps_sih_statistics_match_the_measured_ekf() -> None:
+    """PX4 SIH's EKF against truth (ulog, /work/runs/px4-sysid1): velocity sigma 0.13-0.28 m/s,
+    position 0.09-0.19 m, both with correlation times of about 3-5 s."""
+    prof = PROFILES["gps-sih"]
+    no_resets = EstimatorProfile(**{**prof.__dict__, "name": "gps-sih-no-resets", "reset_rate_hz": 0.0})
+    sv, sp, tv, tp = [], [], [], []
+    for seed in range(3):
+        pos, vel = run(EstimatorModel(no_resets, seed=seed), 400.0)
+        for axis in (0, 1):
+            sv.append(vel[:, axis].std())
+            sp.append(pos[:, axis].std())
+            tv.append(correlation_time(vel[:, axis]))
+            tp.append(correlation_time(pos[:, axis]))
+    print(f"velocity sigma {np.mean(sv):.3f} m/s tau {np.mean(tv):.1f} s; position sigma {np.mean(sp):.3f} m "
+          f"tau {np.mean(tp):.1f} s (model sigma_pos {prof.sigma_pos_m:.3f})")  # fmt: skip
+    assert 0.13 <= np.mean(sv) <= 0.28
+    assert 0.09 <= np.mean(sp) <= 0.19
+    assert 2.5 <= np.mean(tv) <= 5.0 and 2.5 <= np.mean(tp) <= 5.5
+    assert np.mean(sp) == pytest.approx(prof.sigma_pos_m, rel=0.25)
+    assert prof.reported_pos_m == 0.29 and prof.reported_vel_mps == 0.135
+
+
+def test_vision_and_ardupilot_are_centimetre_grade() -> None:
+    for name, limit in (("vision", 0.03), ("ardupilot-sitl", 0.04)):
+        pos, vel = run(EstimatorModel(name, seed=0), 300.0)
+        assert np.abs(pos[:, :2]).std() < limit and np.abs(vel[:, :2]).std() < limit, name
+        assert PROFILES[name].reported_pos_m == 0.03
+
+
+def test_resets_jump_the_position_and_are_counted() -> None:
+    prof = EstimatorProfile("resets", sigma_vel_mps=0.01, reset_rate_hz=1.0, reset_sigma_m=0.5)
+    m = EstimatorModel(prof, seed=1)
+    jumps = 0
+    last = list(m.pos_error)
+    for _ in range(round(20.0 / DT)):
+        before = m.reset_count
+        m.step(DT)
+        step = math.hypot(m.pos_error[0] - last[0], m.pos_error[1] - last[1])
+        if m.reset_count > before:
+            jumps += 1
+        else:
+            assert step < 0.03  # smooth in between (the correction pulls back at most ~|error| dt / tau_pos)
+        last = list(m.pos_error)
+    assert m.reset_count == jumps and 8 <= jumps <= 40
+
+
+def test_unknown_profile_and_bad_values_are_refused() -> None:
+    with pytest.raises(EmulatorConfigError, match="unknown estimator profile"):
+        estimator_profile("gnss-rtk")
+    with pytest.raises(EmulatorConfigError):
+        EstimatorProfile("bad", sigma_vel_mps=-1.0)
+    with pytest.raises(EmulatorConfigError):
+        EstimatorProfile("bad", tau_vel_s=0.0)
