@@ -10,7 +10,10 @@ true vehicle drifts by the estimate's error, and the telemetry reports the estim
 Model, per horizontal axis (the vertical axis uses the same processes, scaled by
 ``vertical_scale``)::
 
-    velocity error  ev:  Ornstein-Uhlenbeck, sigma_v, correlation time tau_v
+    velocity error  ev:  an Ornstein-Uhlenbeck process (correlation time tau_v) through a
+                         first-order low-pass (tau_f): smooth at short time scales, as an
+                         EKF's velocity is (the measured error's increments grow about
+                         linearly with the lag below a second); stationary sigma sigma_v
     position error  ep:  ep' = ev - ep / tau_p   (consistent with the velocity error at
                          short time scales, as an EKF's position follows its velocity;
                          the GNSS / vision correction pulls it back with time constant
@@ -33,9 +36,11 @@ Everything is in the autopilot's local NED frame (m, m/s) and runs on the simula
 
 from __future__ import annotations
 
+import functools
 import math
-import random
 from dataclasses import dataclass
+
+import numpy as np
 
 from sim.errors import EmulatorConfigError
 
@@ -47,7 +52,8 @@ class EstimatorProfile:
     """Error statistics of one estimator set-up (see module docstring for the model).
 
     sigma_vel_mps: stationary 1-sigma velocity error per horizontal axis (m/s);
-    tau_vel_s: its correlation time (s); tau_pos_s: position correction time constant (s);
+    tau_vel_s: its correlation time (s); tau_filter_s: its smoothing low-pass (s, 0: none);
+    tau_pos_s: position correction time constant (s);
     vertical_scale: vertical errors relative to horizontal; reset_rate_hz / reset_sigma_m:
     position resets; noise_pos_m / noise_vel_mps: white noise on reported samples;
     reported_pos_m / reported_vel_mps / reported_vert_m: the accuracy the autopilot
@@ -59,6 +65,7 @@ class EstimatorProfile:
     name: str
     sigma_vel_mps: float = 0.0
     tau_vel_s: float = 1.0
+    tau_filter_s: float = 0.0
     tau_pos_s: float = 1.0
     vertical_scale: float = 0.5
     reset_rate_hz: float = 0.0
@@ -74,8 +81,8 @@ class EstimatorProfile:
 
     def __post_init__(self) -> None:
         for name in (
-            "sigma_vel_mps", "vertical_scale", "reset_rate_hz", "reset_sigma_m", "noise_pos_m", "noise_vel_mps",
-            "reported_pos_m", "reported_vel_mps", "reported_vert_m", "gps_h_acc_m", "gps_v_acc_m",
+            "sigma_vel_mps", "tau_filter_s", "vertical_scale", "reset_rate_hz", "reset_sigma_m", "noise_pos_m",
+            "noise_vel_mps", "reported_pos_m", "reported_vel_mps", "reported_vert_m", "gps_h_acc_m", "gps_v_acc_m",
         ):  # fmt: skip
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
@@ -86,10 +93,24 @@ class EstimatorProfile:
                 raise EmulatorConfigError(f"estimator profile {self.name}: {name} must be > 0 s, got {value!r}")
 
     @property
+    def drive_sigma(self) -> float:
+        """Stationary sigma of the OU process before the low-pass (m/s)."""
+        tv, tf = self.tau_vel_s, self.tau_filter_s
+        return self.sigma_vel_mps * math.sqrt((tv + tf) / tv)
+
+    @property
     def sigma_pos_m(self) -> float:
-        """Stationary 1-sigma position error per horizontal axis (m), without resets."""
-        tp, tv = self.tau_pos_s, self.tau_vel_s
-        return self.sigma_vel_mps * tp * math.sqrt(tv / (tp + tv))
+        """Stationary 1-sigma position error per horizontal axis (m), without resets: the
+        integral of the error spectrum through the position correction (numerically)."""
+        return _sigma_pos(self.drive_sigma, self.tau_vel_s, self.tau_filter_s, self.tau_pos_s)
+
+
+@functools.lru_cache(maxsize=64)
+def _sigma_pos(drive_sigma: float, tv: float, tf: float, tp: float) -> float:
+    w = np.linspace(0.0, 200.0 / min(tv, tp), 20001)[1:]
+    spectrum = 2.0 * drive_sigma**2 * tv / (1.0 + (tv * w) ** 2)
+    gain = tp**2 / (1.0 + (tp * w) ** 2) / (1.0 + (tf * w) ** 2)
+    return math.sqrt(float(np.trapezoid(spectrum * gain, w)) / math.pi)
 
 
 #: The built-in profiles (``EmulatorConfig.estimator``).
@@ -102,6 +123,7 @@ PROFILES: dict[str, EstimatorProfile] = {
         "vision",
         sigma_vel_mps=0.02,
         tau_vel_s=1.0,
+        tau_filter_s=0.3,
         tau_pos_s=1.4,
         vertical_scale=0.5,
         noise_pos_m=0.003,
@@ -113,19 +135,21 @@ PROFILES: dict[str, EstimatorProfile] = {
         gps_v_acc_m=0.05,
     ),
     # PX4 v1.17 SIH with its simulated GNSS, measured (ulog of /work/runs/px4-sysid1): velocity
-    # error sigma 0.13-0.28 m/s with 3-4 s correlation, position 0.09-0.19 m with ~4 s;
+    # error sigma 0.13-0.28 m/s with 3-4 s correlation, position 0.09-0.19 m with ~4 s; the
+    # error's increments 0.005 / 0.014 / 0.034 / 0.10 m/s over 0.008 / 0.04 / 0.2 / 1 s;
     # reported eph 0.29 m, evh 0.135 m/s (medians); rare EKF resets (GNSS corrections: "jumped
     # by up to 1 m in 4 s", PX4 SITL README fact 7).
     "gps-sih": EstimatorProfile(
         "gps-sih",
         sigma_vel_mps=0.2,
-        tau_vel_s=3.5,
+        tau_vel_s=3.0,
+        tau_filter_s=0.6,
         tau_pos_s=0.85,
         vertical_scale=0.5,
         reset_rate_hz=1.0 / 120.0,
         reset_sigma_m=0.3,
-        noise_pos_m=0.01,
-        noise_vel_mps=0.02,
+        noise_pos_m=0.001,
+        noise_vel_mps=0.004,
         reported_pos_m=0.29,
         reported_vel_mps=0.135,
         reported_vert_m=0.5,
@@ -140,6 +164,7 @@ PROFILES: dict[str, EstimatorProfile] = {
         "ardupilot-sitl",
         sigma_vel_mps=0.012,
         tau_vel_s=2.0,
+        tau_filter_s=0.3,
         tau_pos_s=3.0,
         vertical_scale=0.5,
         noise_pos_m=0.002,
@@ -164,53 +189,93 @@ def estimator_profile(profile: str | EstimatorProfile) -> EstimatorProfile:
         raise EmulatorConfigError(f"unknown estimator profile {profile!r} (one of: {names})") from None
 
 
+class _Normals:
+    """Standard normal numbers from a seeded numpy generator, drawn in blocks (cheap to
+    take one at a time from Python)."""
+
+    BLOCK = 4096
+
+    def __init__(self, seed: int) -> None:
+        self._gen = np.random.default_rng(seed)
+        self._buf: list[float] = []
+        self._i = 0
+
+    def next(self) -> float:
+        i = self._i
+        if i >= len(self._buf):
+            self._buf = self._gen.standard_normal(self.BLOCK).tolist()
+            i = 0
+        self._i = i + 1
+        return self._buf[i]
+
+    def uniform(self) -> float:
+        return float(self._gen.random())
+
+
 class EstimatorModel:
     """The estimate's error, advanced on the simulated clock (see module docstring).
 
     ``pos_error`` / ``vel_error``: current error (estimate - truth) in local NED, m and
-    m/s; ``reset_count``: resets so far. Not thread-safe: the autopilot steps it.
+    m/s; ``reset_count``: resets so far. The processes advance every ``UPDATE_S`` of
+    simulated time (the EKF's output changes smoothly; the exact OU update holds for any
+    step), :meth:`step` accumulates the physics steps. Not thread-safe: the autopilot
+    steps it.
     """
+
+    UPDATE_S = 0.02
 
     def __init__(self, profile: str | EstimatorProfile = "ideal", seed: int = 0) -> None:
         self.profile = estimator_profile(profile)
-        self._rng = random.Random(seed)
-        self._noise_rng = random.Random(seed + 0x5EED)
+        self._normals = _Normals(seed)
+        self._noise = _Normals(seed + 0x5EED)
         self.pos_error = [0.0, 0.0, 0.0]
         self.vel_error = [0.0, 0.0, 0.0]
+        self._drive = [0.0, 0.0, 0.0]  # the OU processes before the low-pass
+        self._pending = 0.0
         self.reset_count = 0
         self.active = self.profile.sigma_vel_mps > 0.0 or self.profile.reset_rate_hz > 0.0
         p = self.profile
-        if self.active:  # start in the stationary distribution (the EKF has been running)
-            s = (p.sigma_vel_mps, p.sigma_vel_mps, p.sigma_vel_mps * p.vertical_scale)
+        if self.active:  # start near the stationary distribution (the EKF has been running)
             sp = p.sigma_pos_m
             for i in range(3):
                 scale = 1.0 if i < 2 else p.vertical_scale
-                self.vel_error[i] = self._rng.gauss(0.0, s[i])
-                self.pos_error[i] = self._rng.gauss(0.0, sp * scale)
+                self._drive[i] = self.vel_error[i] = self._normals.next() * p.sigma_vel_mps * scale
+                self.pos_error[i] = self._normals.next() * sp * scale
 
-    def step(self, dt: float) -> None:
-        """Advance the error processes by ``dt`` s (> 0)."""
+    def step(self, dt: float) -> bool:
+        """Advance by ``dt`` s (> 0); True when the errors changed (every ``UPDATE_S``)."""
         if not self.active:
-            return
+            return False
+        self._pending += dt
+        if self._pending < self.UPDATE_S - 1e-12:
+            return False
+        dt, self._pending = self._pending, 0.0
         p = self.profile
-        gauss = self._rng.gauss
+        normal = self._normals.next
         decay = math.exp(-dt / p.tau_vel_s)
         drive = math.sqrt(1.0 - decay * decay)
+        tf = p.tau_filter_s
+        sigma_xy = p.drive_sigma
+        drives, vel, pos = self._drive, self.vel_error, self.pos_error
+        k_pos = dt / p.tau_pos_s
         for i in range(3):
-            sigma = p.sigma_vel_mps if i < 2 else p.sigma_vel_mps * p.vertical_scale
-            ev = self.vel_error[i] * decay + sigma * drive * gauss(0.0, 1.0)  # exact OU update
-            self.vel_error[i] = ev
-            self.pos_error[i] += (ev - self.pos_error[i] / p.tau_pos_s) * dt
-        if p.reset_rate_hz > 0.0 and self._rng.random() < p.reset_rate_hz * dt:
+            sigma = sigma_xy if i < 2 else sigma_xy * p.vertical_scale
+            x = drives[i] * decay + sigma * drive * normal()  # exact OU update
+            drives[i] = x
+            ev = vel[i] + (x - vel[i]) * dt / tf if tf > 0.0 else x
+            vel[i] = ev
+            pos[i] += ev * dt - pos[i] * k_pos
+        if p.reset_rate_hz > 0.0 and self._normals.uniform() < p.reset_rate_hz * dt:
             self.reset_count += 1
-            self.pos_error[0] += gauss(0.0, p.reset_sigma_m)
-            self.pos_error[1] += gauss(0.0, p.reset_sigma_m)
+            pos[0] += normal() * p.reset_sigma_m
+            pos[1] += normal() * p.reset_sigma_m
+        return True
 
     def sample_noise(self) -> tuple[float, float, float, float, float, float]:
         """White noise for one reported sample: (n, e, d) m and (vn, ve, vd) m/s."""
         p = self.profile
         if p.noise_pos_m == 0.0 and p.noise_vel_mps == 0.0:
             return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
-        g = self._noise_rng.gauss
+        g = self._noise.next
         sp, sv = p.noise_pos_m, p.noise_vel_mps
-        return g(0.0, sp), g(0.0, sp), g(0.0, sp), g(0.0, sv), g(0.0, sv), g(0.0, sv)
+        return g() * sp, g() * sp, g() * sp, g() * sv, g() * sv, g() * sv
