@@ -70,21 +70,33 @@ class FrameSpec:
     message_class: type  #: pymavlink's class (decoded frames become instances of it)
 
     @classmethod
-    def of(cls, message_class: type) -> FrameSpec | None:
-        """The spec of a pymavlink message class, or None if it has numeric arrays."""
+    def of(cls, message_class: type, *, arrays: bool = False) -> FrameSpec | None:
+        """The spec of a pymavlink message class, or None if it has numeric arrays (unless
+        ``arrays``: then the spec frames them, values given as sequences, and decodes
+        nothing: its ``from_wire`` raises)."""
         names: list[str] = list(message_class.fieldnames)  # type: ignore[attr-defined]
         types: list[str] = list(message_class.fieldtypes)  # type: ignore[attr-defined]
         lengths = dict(zip(message_class.ordered_fieldnames, message_class.array_lengths, strict=True))  # type: ignore[attr-defined]
-        if any(lengths[n] and t != "char" for n, t in zip(names, types, strict=True)):
+        numeric_arrays = [n for n, t in zip(names, types, strict=True) if lengths[n] and t != "char"]
+        if numeric_arrays and not arrays:
             return None
         order = [names.index(n) for n in message_class.ordered_fieldnames]  # type: ignore[attr-defined]
-        to_wire = _permutation(order)
-        from_wire = _permutation([order.index(i) for i in range(len(order))])
+        to_wire: Callable[[Sequence[Any]], tuple[Any, ...]]
+        from_wire: Callable[[Sequence[Any]], tuple[Any, ...]]
+        if numeric_arrays:
+            to_wire = _flattening([(i, lengths[names[i]] if names[i] in numeric_arrays else 0) for i in order])
+            from_wire = _no_decode
+        else:
+            to_wire = _permutation(order)
+            from_wire = _permutation([order.index(i) for i in range(len(order))])
         encode = getattr(mavlink.MAVLink, f"{str(message_class.msgname).lower()}_encode")  # type: ignore[attr-defined]
         defaults = {
             p.name: p.default for p in inspect.signature(encode).parameters.values() if p.default is not p.empty
         }
-        padding = tuple(defaults.get(n, b"" if t == "char" else 0) for n, t in zip(names, types, strict=True))
+        padding = tuple(
+            defaults.get(n, b"" if t == "char" else ([0] * lengths[n] if n in numeric_arrays else 0))
+            for n, t in zip(names, types, strict=True)
+        )
         return cls(
             int(message_class.id),  # type: ignore[attr-defined]
             str(message_class.msgname),  # type: ignore[attr-defined]
@@ -104,6 +116,28 @@ def _permutation(order: list[int]) -> Callable[[Sequence[Any]], tuple[Any, ...]]
         only = order[0]
         return lambda values: (values[only],)  # itemgetter of one index returns no tuple
     return cast(Callable[[Sequence[Any]], tuple[Any, ...]], operator.itemgetter(*order))
+
+
+def _flattening(fields: list[tuple[int, int]]) -> Callable[[Sequence[Any]], tuple[Any, ...]]:
+    """values -> wire-order tuple with the array fields (length > 0) spread out."""
+
+    def to_wire(values: Sequence[Any]) -> tuple[Any, ...]:
+        out: list[Any] = []
+        for i, n in fields:
+            if n:
+                v = values[i]
+                if len(v) != n:
+                    raise ValueError(f"array field {i} wants {n} values, got {len(v)}")
+                out.extend(v)
+            else:
+                out.append(values[i])
+        return tuple(out)
+
+    return to_wire
+
+
+def _no_decode(values: Sequence[Any]) -> tuple[Any, ...]:
+    raise TypeError("an array spec frames messages, it does not decode them")
 
 
 def decode_frame(data: bytes, specs: dict[int, FrameSpec | None]) -> Any | None:

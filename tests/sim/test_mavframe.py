@@ -201,3 +201,36 @@ def test_decode_leaves_everything_else_to_pymavlink() -> None:
             junk[1] = max(0, n - 12) & 0xFF
             junk[2] = 0
         decode_frame(bytes(junk), specs)
+
+
+def test_array_specs_frame_like_pymavlink() -> None:
+    """FrameSpec.of(..., arrays=True) for the types with numeric arrays (ODOMETRY, the
+    emulator's, among them): the same bytes as pymavlink's pack."""
+    rng = np.random.default_rng(5)
+    checked = 0
+    for cls in mavlink.mavlink_map.values():
+        lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))  # type: ignore[attr-defined]
+        if not any(lengths[n] and t != "char" for n, t in zip(cls.fieldnames, cls.fieldtypes, strict=True)):  # type: ignore[attr-defined]
+            continue
+        spec = FrameSpec.of(cls, arrays=True)
+        assert spec is not None
+        values = []
+        for n, t in zip(cls.fieldnames, cls.fieldtypes, strict=True):  # type: ignore[attr-defined]
+            count = lengths[n]
+            if t == "char":
+                values.append(b"ab"[: max(count, 1)])
+            elif t in ("float", "double"):
+                values.append([float(x) for x in rng.normal(size=count)] if count else float(rng.normal()))
+            else:
+                ints = [int(x) for x in rng.integers(0, 100, size=max(count, 1))]
+                values.append(ints if count else ints[0])
+        mav = mavlink.MAVLink(None, 42, 17)
+        mav.seq = 9
+        expected = bytes(getattr(mav, f"{cls.msgname.lower()}_encode")(*values).pack(mav))  # type: ignore[attr-defined]
+        w = FrameWriter(42, 17)
+        w.seq = 9
+        assert w.frame(spec, values) == expected, cls.msgname  # type: ignore[attr-defined]
+        with pytest.raises(TypeError):
+            spec.from_wire(())
+        checked += 1
+    assert checked > 10
