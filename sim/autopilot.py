@@ -1,26 +1,26 @@
-"""PX4-like commander and navigator on top of :class:`sim.vehicle.Vehicle` (pure: no I/O).
+"""What every emulated autopilot shares (pure: no I/O), and the flavour interface.
 
-Everything here runs on the vehicle's simulated clock (``vehicle.t``), so the same rules
-hold in lockstep and in real time. The MAVLink shell (:mod:`sim.emulator`) turns messages
-into calls of :class:`Autopilot` and drains :attr:`Autopilot.events` into STATUSTEXT.
+Each autopilot's own behaviour lives in its own module, as qpsolvers keeps one module per
+solver: :mod:`sim.px4` (PX4 v1.17 multicopter) and :mod:`sim.ardupilot` (ArduCopter 4.7).
+Both derive from :class:`AutopilotBase`, which the MAVLink shell (:mod:`sim.emulator`)
+talks to: it asks the flavour for its HEARTBEAT fields, default stream rates, which
+messages it can stream, its parameter table and wire encoding, how it acknowledges
+DO_SET_MODE, and it hands it commands and setpoints. Everything runs on the vehicle's
+simulated clock (``vehicle.t``), so lockstep and real time behave alike.
 
-Modes follow PX4's ``custom_mode = main << 16 | sub << 24`` encoding. Without RC, only
-modes that need no manual control are available: Hold (AUTO.LOITER), Takeoff, Land,
-Return (AUTO.RTL) and Offboard; Position/Altitude/Manual/Stabilized/Acro and Mission are
-refused with PX4's "Switching to <mode> is currently not available".
+Frames. The physics (:class:`sim.vehicle.Vehicle`) lives in the map frame ("world"): the
+map's obstacles and ground truth. The autopilot knows nothing of the map. It boots at
+local NED (0, 0, 0) where the vehicle stands at boot, with its north axis on true north,
+and every position it sends or accepts (LOCAL_POSITION_NED, setpoints, HOME_POSITION,
+GLOBAL_POSITION_INT through the geodetic origin) is in that local frame.
+:class:`FrameTransform` maps between the two: the boot position in the map, and the
+map's x axis relative to true north (``map_yaw``).
 
-Offboard, as PX4 v1.17:
+Estimate. The autopilot flies on its state estimate, truth plus the error of an
+:class:`sim.estimator.EstimatorModel`, which it steps and hands to the vehicle's loops.
 
-* the offboard signal is *present* while setpoints stream faster than 2 Hz: the last two
-  arrived less than 0.5 s apart and the last is younger than ``min(0.5 s, COM_OF_LOSS_T)``;
-  switching into Offboard (or arming in it) without it is TEMPORARILY_REJECTED with
-  "Switching to Offboard is currently not available";
-* in Offboard, no setpoint for longer than ``COM_OF_LOSS_T`` (default 1.0 s) gives
-  "Failsafe activated" and the ``COM_OBL_RC_ACT`` action (3 Return, 4 Land, 5 Hold;
-  default Hold for indoor maps; PX4 itself, without RC, ends up in Return).
-
-Return is indoor-flavoured: straight back to home at the current height (no climb to
-``RTL_RETURN_ALT``), then land.
+Re-exported for older imports: ``Autopilot`` (= :class:`sim.px4.PX4Autopilot`),
+``Mode`` and ``params_from_vehicle`` (PX4's), ``MODE_NAMES`` (both flavours' names).
 """
 
 from __future__ import annotations
@@ -30,22 +30,37 @@ import struct
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from enum import IntEnum
+from typing import TYPE_CHECKING, Any, ClassVar
 
 from sim.errors import EmulatorConfigError
-from sim.vehicle import CrashReport, Setpoint, Vehicle, VehicleParams
+from sim.estimator import EstimatorModel
+from sim.vehicle import CrashReport, Setpoint, Vehicle, VehicleParams, wrap_pi
 
 __all__ = [
+    "FORCE_MAGIC",
     "MODE_NAMES",
     "Autopilot",
+    "AutopilotBase",
     "CommandResult",
     "Event",
+    "FrameTransform",
     "Mode",
     "Outcome",
     "ParamSpec",
     "Params",
     "Severity",
+    "VehicleMapping",
     "params_from_vehicle",
 ]
+
+FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2 that skips checks (both autopilots)
+
+# MAV_PARAM_TYPE values
+PARAM_INT8 = 2
+PARAM_INT16 = 4
+PARAM_INT32 = 6
+PARAM_REAL32 = 9
+_INT_RANGES = {PARAM_INT8: (-128, 127), PARAM_INT16: (-32768, 32767), PARAM_INT32: (-(2**31), 2**31 - 1)}
 
 
 class CommandResult(IntEnum):
@@ -72,56 +87,6 @@ class Severity(IntEnum):
     DEBUG = 7
 
 
-class Mode(IntEnum):
-    """PX4 flight modes as their custom_mode value (main << 16 | sub << 24)."""
-
-    MANUAL = 1 << 16
-    ALTCTL = 2 << 16
-    POSCTL = 3 << 16
-    AUTO_READY = 4 << 16 | 1 << 24
-    AUTO_TAKEOFF = 4 << 16 | 2 << 24
-    AUTO_LOITER = 4 << 16 | 3 << 24
-    AUTO_MISSION = 4 << 16 | 4 << 24
-    AUTO_RTL = 4 << 16 | 5 << 24
-    AUTO_LAND = 4 << 16 | 6 << 24
-    ACRO = 5 << 16
-    OFFBOARD = 6 << 16
-    STABILIZED = 7 << 16
-
-    @property
-    def main(self) -> int:
-        return (self.value >> 16) & 0xFF
-
-    @property
-    def sub(self) -> int:
-        return (self.value >> 24) & 0xFF
-
-    @classmethod
-    def from_main_sub(cls, main: int, sub: int) -> Mode | None:
-        """The mode for PX4 main/sub mode numbers (AUTO without sub mode means Hold)."""
-        if main == 4 and sub == 0:
-            sub = 3
-        if main != 4:
-            sub = 0
-        try:
-            return cls((main & 0xFF) << 16 | (sub & 0xFF) << 24)
-        except ValueError:
-            return None
-
-
-#: Names PX4 uses in its messages.
-MODE_NAMES = {
-    Mode.MANUAL: "Manual", Mode.ALTCTL: "Altitude", Mode.POSCTL: "Position", Mode.AUTO_READY: "Ready",
-    Mode.AUTO_TAKEOFF: "Takeoff", Mode.AUTO_LOITER: "Hold", Mode.AUTO_MISSION: "Mission",
-    Mode.AUTO_RTL: "Return", Mode.AUTO_LAND: "Land", Mode.ACRO: "Acro", Mode.OFFBOARD: "Offboard",
-    Mode.STABILIZED: "Stabilized",
-}  # fmt: skip
-
-_NO_RC_MODES = {Mode.MANUAL, Mode.ALTCTL, Mode.POSCTL, Mode.ACRO, Mode.STABILIZED, Mode.AUTO_MISSION, Mode.AUTO_READY}
-_FAILSAFE_ACTIONS = {3: Mode.AUTO_RTL, 4: Mode.AUTO_LAND, 5: Mode.AUTO_LOITER}
-FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2 that skips checks
-
-
 @dataclass(frozen=True)
 class Outcome:
     """Result of a command: MAV_RESULT and the reason (also sent as STATUSTEXT if set)."""
@@ -142,8 +107,8 @@ class Event:
 # ---------------------------------------------------------------------- parameters
 @dataclass(frozen=True)
 class ParamSpec:
-    """One parameter: PX4 name, MAVLink type (int or float), default, inclusive range,
-    allowed values (ints, optional), unit and description."""
+    """One parameter: name, integer or not, default, inclusive range, unit, description,
+    allowed values (ints, optional) and MAV_PARAM_TYPE (default INT32 / REAL32)."""
 
     name: str
     is_int: bool
@@ -153,75 +118,47 @@ class ParamSpec:
     unit: str
     description: str
     choices: tuple[int, ...] = ()
+    ptype: int = 0
 
-
-PARAM_SPECS: tuple[ParamSpec, ...] = (
-    ParamSpec("COM_OF_LOSS_T", False, 1.0, 0.0, 60.0, "s", "Offboard loss timeout"),
-    ParamSpec("COM_OBL_RC_ACT", True, 5, 3, 5, "", "Offboard loss failsafe: 3 Return, 4 Land, 5 Hold", (3, 4, 5)),
-    ParamSpec("COM_DISARM_LAND", False, 2.0, -1.0, 20.0, "s", "Auto-disarm after landing (<0 off)"),
-    ParamSpec("COM_DISARM_PRFLT", False, 10.0, -1.0, 20.0, "s", "Auto-disarm if no takeoff (<0 off)"),
-    ParamSpec("MIS_TAKEOFF_ALT", False, 2.5, 0.1, 100.0, "m", "Default takeoff altitude above home"),
-    ParamSpec("MPC_TKO_SPEED", False, 1.5, 0.1, 5.0, "m/s", "Takeoff climb rate"),
-    ParamSpec("MPC_LAND_SPEED", False, 0.7, 0.1, 3.0, "m/s", "Landing descent rate"),
-    ParamSpec("MPC_XY_CRUISE", False, 5.0, 0.1, 20.0, "m/s", "Horizontal speed in Return"),
-    ParamSpec("MPC_XY_VEL_MAX", False, 12.0, 0.1, 20.0, "m/s", "Horizontal velocity limit"),
-    ParamSpec("MPC_Z_VEL_MAX_UP", False, 3.0, 0.1, 8.0, "m/s", "Climb rate limit"),
-    ParamSpec("MPC_Z_VEL_MAX_DN", False, 1.5, 0.1, 4.0, "m/s", "Descent rate limit"),
-    ParamSpec("MPC_ACC_HOR_MAX", False, 5.0, 0.1, 15.0, "m/s^2", "Horizontal acceleration limit"),
-    ParamSpec("MPC_ACC_UP_MAX", False, 4.0, 0.1, 15.0, "m/s^2", "Upward acceleration limit"),
-    ParamSpec("MPC_ACC_DOWN_MAX", False, 3.0, 0.1, 15.0, "m/s^2", "Downward acceleration limit"),
-    ParamSpec("MPC_XY_P", False, 0.95, 0.01, 5.0, "1/s", "Horizontal position gain"),
-    ParamSpec("MPC_Z_P", False, 1.0, 0.01, 5.0, "1/s", "Vertical position gain"),
-    ParamSpec("MPC_XY_VEL_P_ACC", False, 1.8, 0.1, 20.0, "1/s", "Horizontal velocity gain (1 / time constant)"),
-    ParamSpec("MPC_Z_VEL_P_ACC", False, 4.0, 0.1, 20.0, "1/s", "Vertical velocity gain (1 / time constant)"),
-    ParamSpec("MC_YAW_P", False, 2.8, 0.1, 10.0, "1/s", "Yaw gain"),
-    ParamSpec("MC_YAWRATE_MAX", False, 200.0, 1.0, 1800.0, "deg/s", "Yaw rate limit"),
-    ParamSpec("SIM_CRASH_SPD", False, 1.0, 0.01, 50.0, "m/s", "Normal impact speed that is a crash"),
-)
-
-_VEHICLE_FIELDS: dict[str, Callable[[float], tuple[str, float]]] = {
-    "MPC_XY_VEL_MAX": lambda v: ("max_vel_xy", v),
-    "MPC_Z_VEL_MAX_UP": lambda v: ("max_vel_up", v),
-    "MPC_Z_VEL_MAX_DN": lambda v: ("max_vel_down", v),
-    "MPC_ACC_HOR_MAX": lambda v: ("max_acc_xy", v),
-    "MPC_ACC_UP_MAX": lambda v: ("max_acc_up", v),
-    "MPC_ACC_DOWN_MAX": lambda v: ("max_acc_down", v),
-    "MPC_XY_P": lambda v: ("pos_gain_xy", v),
-    "MPC_Z_P": lambda v: ("pos_gain_z", v),
-    "MPC_XY_VEL_P_ACC": lambda v: ("vel_tau_xy", 1.0 / v),
-    "MPC_Z_VEL_P_ACC": lambda v: ("vel_tau_z", 1.0 / v),
-    "MC_YAW_P": lambda v: ("yaw_gain", v),
-    "MC_YAWRATE_MAX": lambda v: ("max_yaw_rate", math.radians(v)),
-    "SIM_CRASH_SPD": lambda v: ("crash_speed", v),
-}
-
-
-def params_from_vehicle(vp: VehicleParams) -> dict[str, float]:
-    """The PX4 parameter values that reproduce ``vp`` (inverse of the vehicle mapping)."""
-    return {
-        "MPC_XY_VEL_MAX": vp.max_vel_xy,
-        "MPC_Z_VEL_MAX_UP": vp.max_vel_up,
-        "MPC_Z_VEL_MAX_DN": vp.max_vel_down,
-        "MPC_ACC_HOR_MAX": vp.max_acc_xy,
-        "MPC_ACC_UP_MAX": vp.max_acc_up,
-        "MPC_ACC_DOWN_MAX": vp.max_acc_down,
-        "MPC_XY_P": vp.pos_gain_xy,
-        "MPC_Z_P": vp.pos_gain_z,
-        "MPC_XY_VEL_P_ACC": 1.0 / vp.vel_tau_xy,
-        "MPC_Z_VEL_P_ACC": 1.0 / vp.vel_tau_z,
-        "MC_YAW_P": vp.yaw_gain,
-        "MC_YAWRATE_MAX": math.degrees(vp.max_yaw_rate),
-        "SIM_CRASH_SPD": vp.crash_speed,
-    }
+    @property
+    def param_type(self) -> int:
+        """MAV_PARAM_TYPE on the wire."""
+        if self.ptype:
+            return self.ptype
+        return PARAM_INT32 if self.is_int else PARAM_REAL32
 
 
 class Params:
-    """The parameter table (PX4 names, the ones the emulator really uses), in a fixed order."""
+    """A parameter table in a fixed order (the flavour's names and types).
 
-    def __init__(self, overrides: dict[str, float] | None = None) -> None:
-        self.specs = {s.name: s for s in PARAM_SPECS}
-        self.names = [s.name for s in PARAM_SPECS]
-        self.values: dict[str, float] = {s.name: float(s.default) for s in PARAM_SPECS}
+    ``encoding``: how PARAM_VALUE / PARAM_SET carry integer parameters: "bytewise" (the
+    int32 bits in the float, PX4; AUTOPILOT_VERSION advertises PARAM_ENCODE_BYTEWISE) or
+    "cast" (the value converted to float, ArduPilot's PARAM_ENCODE_C_CAST).
+    ``strict_wire``: PARAM_SET outside the range is refused (PX4); ArduPilot stores what it
+    is sent (converted to the parameter's type), so it is False there. Configuration
+    overrides are always range-checked.
+    """
+
+    def __init__(
+        self,
+        overrides: dict[str, float] | None = None,
+        specs: tuple[ParamSpec, ...] | None = None,
+        *,
+        encoding: str = "bytewise",
+        strict_wire: bool = True,
+    ) -> None:
+        if specs is None:
+            from sim import px4
+
+            specs = px4.PARAM_SPECS
+        if encoding not in ("bytewise", "cast"):
+            raise EmulatorConfigError(f"parameter encoding must be 'bytewise' or 'cast', got {encoding!r}")
+        self.encoding = encoding
+        self.strict_wire = strict_wire
+        self.specs = {s.name: s for s in specs}
+        self.names = [s.name for s in specs]
+        self._index = {name: i for i, name in enumerate(self.names)}
+        self.values: dict[str, float] = {s.name: float(s.default) for s in specs}
         self.listeners: list[Callable[[str, float], None]] = []
         for name, value in (overrides or {}).items():
             self.set(name, value)
@@ -235,28 +172,41 @@ class Params:
     def __len__(self) -> int:
         return len(self.names)
 
-    def set(self, name: str, value: float) -> float:
-        """Validate and store; returns the stored value. Raises EmulatorConfigError."""
+    def index(self, name: str) -> int:
+        """Position of ``name`` in the table."""
+        return self._index[name]
+
+    def set(self, name: str, value: float, *, from_wire: bool = False) -> float:
+        """Validate and store; returns the stored value. Raises EmulatorConfigError.
+        ``from_wire``: a PARAM_SET (see ``strict_wire``)."""
         spec = self.specs.get(name)
         if spec is None:
             raise EmulatorConfigError(f"unknown parameter {name!r}")
         value = float(value)
-        if not math.isfinite(value) or not (spec.minimum <= value <= spec.maximum):
-            raise EmulatorConfigError(
-                f"{name} must be in [{spec.minimum:g}, {spec.maximum:g}] {spec.unit}, got {value:g}"
-            )
-        if spec.is_int and (value != int(value) or (spec.choices and int(value) not in spec.choices)):
-            allowed = ", ".join(str(c) for c in spec.choices) or "integers"
-            raise EmulatorConfigError(f"{name} must be one of {allowed}, got {value:g}")
+        if not math.isfinite(value):
+            raise EmulatorConfigError(f"{name} must be a finite number, got {value!r}")
+        if from_wire and not self.strict_wire:
+            if spec.is_int:
+                lo, hi = _INT_RANGES.get(spec.param_type, _INT_RANGES[PARAM_INT32])
+                value = float(min(max(round(value), lo), hi))
+        else:
+            if not (spec.minimum <= value <= spec.maximum):
+                raise EmulatorConfigError(
+                    f"{name} must be in [{spec.minimum:g}, {spec.maximum:g}] {spec.unit}, got {value:g}"
+                )
+            if spec.is_int and (value != int(value) or (spec.choices and int(value) not in spec.choices)):
+                allowed = ", ".join(str(c) for c in spec.choices) or "integers"
+                raise EmulatorConfigError(f"{name} must be one of {allowed}, got {value:g}")
         self.values[name] = value
         for listener in self.listeners:
             listener(name, value)
         return value
 
+    # The bytewise helpers (PX4), static as before; the instance ones follow ``encoding``.
     @staticmethod
     def decode_wire(spec: ParamSpec, wire: float) -> float:
-        """Value of a PARAM_SET float for ``spec``: int params use PX4's bytewise encoding
-        (int32 bits in the float), falling back to a plain cast for integral floats."""
+        """Value of a PARAM_SET float for ``spec`` (bytewise): int params carry the int32
+        bits in the float; a plain cast of an integral float is understood too."""
         if not spec.is_int:
             return float(wire)
         raw = struct.unpack("<i", struct.pack("<f", wire))[0]
@@ -271,44 +221,229 @@ class Params:
             return float(value)
         return float(struct.unpack("<f", struct.pack("<i", int(value)))[0])
 
+    def from_wire(self, name: str, wire: float) -> float:
+        """A PARAM_SET value in this table's encoding."""
+        spec = self.specs[name]
+        return Params.decode_wire(spec, wire) if self.encoding == "bytewise" else float(wire)
+
+    def to_wire(self, name: str) -> float:
+        """The PARAM_VALUE float of ``name`` in this table's encoding."""
+        spec = self.specs[name]
+        value = self.values[name]
+        return Params.encode_wire(spec, value) if self.encoding == "bytewise" else float(value)
+
+
+@dataclass(frozen=True)
+class VehicleMapping:
+    """A parameter that sets a :class:`VehicleParams` field: ``field``, and the conversions
+    parameter -> field and field -> parameter."""
+
+    field: str
+    to_vehicle: Callable[[float], float]
+    from_vehicle: Callable[[float], float]
+
+
+# -------------------------------------------------------------------------- frames
+@dataclass(frozen=True)
+class FrameTransform:
+    """The autopilot's local NED frame placed in the map frame.
+
+    ``origin``: (north, east) m of the local origin in the map (the boot position);
+    ``map_yaw``: the map's x (north) axis relative to true north (rad, towards east).
+    A map-frame vector (dn, de) is (cos y dn - sin y de, sin y dn + cos y de) in the local
+    frame; headings add ``map_yaw``; "down" is the same in both (ground at 0).
+    """
+
+    origin: tuple[float, float] = (0.0, 0.0)
+    map_yaw: float = 0.0
+
+    @property
+    def identity_rotation(self) -> bool:
+        return self.map_yaw == 0.0
+
+    def _cs(self) -> tuple[float, float]:
+        return math.cos(self.map_yaw), math.sin(self.map_yaw)
+
+    def vector_to_local(self, n: float, e: float) -> tuple[float, float]:
+        """A map-frame horizontal vector in the local frame."""
+        if self.map_yaw == 0.0:
+            return n, e
+        c, s = self._cs()
+        return c * n - s * e, s * n + c * e
+
+    def vector_to_map(self, n: float, e: float) -> tuple[float, float]:
+        """A local-frame horizontal vector in the map frame."""
+        if self.map_yaw == 0.0:
+            return n, e
+        c, s = self._cs()
+        return c * n + s * e, -s * n + c * e
+
+    def to_local(self, n: float, e: float) -> tuple[float, float]:
+        """A map point (north, east) m in the local frame."""
+        return self.vector_to_local(n - self.origin[0], e - self.origin[1])
+
+    def to_map(self, n: float, e: float) -> tuple[float, float]:
+        """A local point (north, east) m in the map frame."""
+        dn, de = self.vector_to_map(n, e)
+        return dn + self.origin[0], de + self.origin[1]
+
+    def yaw_to_local(self, yaw: float) -> float:
+        """A map-frame heading (rad) as the autopilot sees it (from true north)."""
+        return yaw if self.map_yaw == 0.0 else wrap_pi(yaw + self.map_yaw)
+
+    def yaw_to_map(self, yaw: float) -> float:
+        """A local heading (rad) in the map frame."""
+        return yaw if self.map_yaw == 0.0 else wrap_pi(yaw - self.map_yaw)
+
+    def setpoint_to_map(self, sp: Setpoint) -> Setpoint:
+        """A local-frame setpoint in the map frame (a horizontal pair with one component
+        unset cannot be rotated: it is dropped unless the frames are aligned)."""
+        nan = math.nan
+        pn, pe, pd = sp.position
+        if pn == pn and pe == pe:
+            pn, pe = self.to_map(pn, pe)
+        elif self.map_yaw == 0.0:
+            pn = pn + self.origin[0] if pn == pn else nan
+            pe = pe + self.origin[1] if pe == pe else nan
+        else:
+            pn = pe = nan
+
+        def vec(v: tuple[float, float, float]) -> tuple[float, float, float]:
+            a, b, c = v
+            if self.map_yaw == 0.0:
+                return a, b, c
+            if a == a and b == b:
+                a, b = self.vector_to_map(a, b)
+                return a, b, c
+            return nan, nan, c
+
+        yaw = sp.yaw if sp.yaw != sp.yaw else self.yaw_to_map(sp.yaw)
+        return Setpoint((pn, pe, pd), vec(sp.velocity), vec(sp.acceleration), yaw, sp.yaw_rate)
+
 
 # ------------------------------------------------------------------------ autopilot
-class Autopilot:
-    """Commander + navigator. Call :meth:`step` instead of ``vehicle.step``."""
+class AutopilotBase:
+    """The flavour interface and what both autopilots share. Call :meth:`step` instead
+    of ``vehicle.step``.
 
-    def __init__(self, vehicle: Vehicle, params: Params | None = None) -> None:
-        """``params``: the PX4 parameters (they set the vehicle's inner-loop parameters);
-        None: PX4 defaults, with the inner-loop ones taken from ``vehicle.params``."""
+    Subclasses set the class attributes below and implement the mode logic
+    (:meth:`_init_modes`, :meth:`_step_modes`, the commands).
+    """
+
+    #: flavour name ("px4" / "ardupilot")
+    name: ClassVar[str] = ""
+    #: HEARTBEAT.autopilot (MAV_AUTOPILOT) and .type (MAV_TYPE, 2 = quadrotor)
+    mav_autopilot: ClassVar[int] = 0
+    mav_type: ClassVar[int] = 2
+    #: default telemetry rates per link (message id -> Hz)
+    default_rates_hz: ClassVar[dict[int, float]] = {}
+    #: message ids SET_MESSAGE_INTERVAL / REQUEST_MESSAGE accept (None: every one the shell builds)
+    streamable: ClassVar[frozenset[int] | None] = None
+    #: AUTOPILOT_VERSION flight_sw_version and capabilities
+    flight_sw_version: ClassVar[int] = 0
+    capabilities: ClassVar[int] = 0
+    #: parameter table, encoding and strictness (see Params)
+    param_specs: ClassVar[tuple[ParamSpec, ...]] = ()
+    param_encoding: ClassVar[str] = "bytewise"
+    param_strict_wire: ClassVar[bool] = True
+    #: parameters that set vehicle fields
+    vehicle_mapping: ClassVar[dict[str, VehicleMapping]] = {}
+    #: the identified closed velocity loop (VehicleParams fields) of ``realistic_loop``
+    identified_loop: ClassVar[dict[str, float]] = {}
+    #: the flavour's own vehicle defaults (VehicleParams fields; speeds, gains)
+    flavour_vehicle: ClassVar[dict[str, float]] = {}
+    #: the estimator profile this flavour uses by default
+    default_estimator: ClassVar[str] = "ideal"
+    #: boot-to-estimate time (s) by default
+    default_warmup_s: ClassVar[float] = 0.0
+    #: mode number -> name of this flavour
+    mode_names: ClassVar[dict[int, str]] = {}
+    #: the current mode (the flavour's IntEnum; its custom_mode number)
+    mode: IntEnum
+
+    def __init__(
+        self,
+        vehicle: Vehicle,
+        params: Params | None = None,
+        *,
+        frame: FrameTransform | None = None,
+        estimator: EstimatorModel | None = None,
+        warmup_s: float | None = None,
+        origin_alt: float = 488.0,
+        seed: int = 0,
+    ) -> None:
+        """``vehicle``: the physics (map frame); ``params``: this flavour's parameters
+        (they set the vehicle's loop parameters; None: defaults, with the loop ones taken
+        from ``vehicle.params``); ``frame``: the local frame in the map (None: the
+        local origin where the vehicle is now, axes along the map's); ``estimator``:
+        the estimate's error (None: ideal); ``warmup_s``: simulated seconds from boot
+        until the estimate is valid (None: the flavour's default; a vehicle that starts
+        airborne starts warm); ``origin_alt``: altitude (m AMSL) of
+        the local origin; ``seed``: for this flavour's own random processes."""
         self.vehicle = vehicle
-        self.params = params if params is not None else Params(params_from_vehicle(vehicle.params))
+        self.frame = frame or FrameTransform((vehicle.n, vehicle.e))
+        self.estimator = estimator or EstimatorModel("ideal")
+        self.origin_alt = float(origin_alt)
+        self.seed = int(seed)
+        self.warmup_s = self.default_warmup_s if warmup_s is None else float(warmup_s)
+        if not (math.isfinite(self.warmup_s) and self.warmup_s >= 0.0):
+            raise EmulatorConfigError(f"warmup_s must be >= 0 s, got {warmup_s!r}")
+        self.params = params if params is not None else self.make_params(self.params_from_vehicle(vehicle.params))
         self.params.listeners.append(self._param_changed)
-        for name in _VEHICLE_FIELDS:
-            self._param_changed(name, self.params[name])
+        for name in self.vehicle_mapping:
+            if name in self.params:
+                self._param_changed(name, self.params[name])
         self.events: list[Event] = []
         self.vehicle.on_crash = self._crashed
         self._init_state()
 
+    # ----------------------------------------------------------- construction
+    @classmethod
+    def make_params(cls, overrides: dict[str, float] | None = None) -> Params:
+        """This flavour's parameter table with ``overrides``."""
+        return Params(overrides, cls.param_specs, encoding=cls.param_encoding, strict_wire=cls.param_strict_wire)
+
+    @classmethod
+    def params_from_vehicle(cls, vp: VehicleParams) -> dict[str, float]:
+        """The parameter values that reproduce ``vp`` (inverse of the vehicle mapping)."""
+        out = {}
+        for name, m in cls.vehicle_mapping.items():
+            value = getattr(vp, m.field)
+            out[name] = m.from_vehicle(value)
+        return out
+
     def _init_state(self) -> None:
         v = self.vehicle
-        self.mode = Mode.AUTO_LOITER
-        self.home = (v.n, v.e, 0.0)
-        self.home_yaw = v.yaw
+        self.boot_time = v.t
         self.armed_at = 0.0 if v.armed else math.nan
         self.landed_at = math.nan
         self.took_off = not v.on_ground
         self.failsafe = False
-        self._sp_times: list[float] = []  # last two setpoint arrival times (s)
+        self.warm = self.warmup_s <= 0.0 or (v.armed and not v.on_ground)
+        self.home: tuple[float, float, float] = (0.0, 0.0, 0.0)  # local NED
+        self.home_alt = self.origin_alt  # m AMSL
+        self.home_set = self.warm
+        self._last_sp_time = -math.inf
         self._offboard_sp: Setpoint | None = None
-        self._takeoff_target = 0.0
-        self._hold = Setpoint.hold(v.n, v.e, v.d, v.yaw)
-        self._landing = False
-        if v.armed and not v.on_ground:
-            self._enter_hold()
+        self._reported_at = math.nan
+        self._reported = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        self._push_estimate()
+        self._init_modes()
 
-    # -------------------------------------------------------------------- helpers
+    def _init_modes(self) -> None:
+        """Flavour: the boot mode and its state."""
+        raise NotImplementedError
+
+    # -------------------------------------------------------------- helpers
     @property
     def time(self) -> float:
         return self.vehicle.t
+
+    @property
+    def mode_name(self) -> str:
+        """The current mode's name as this autopilot calls it."""
+        mode = getattr(self, "mode", None)
+        return self.mode_names.get(int(mode), str(mode)) if mode is not None else "?"
 
     def say(self, severity: Severity, text: str) -> None:
         """Queue a STATUSTEXT."""
@@ -323,266 +458,217 @@ class Autopilot:
     def in_air(self) -> bool:
         return not self.vehicle.on_ground
 
-    def landed_state(self) -> int:
-        """MAV_LANDED_STATE: 1 on ground, 2 in air, 3 taking off, 4 landing."""
-        if self.vehicle.on_ground:
-            return 1
-        if self.mode == Mode.AUTO_TAKEOFF:
-            return 3
-        if self.mode == Mode.AUTO_LAND or (self.mode == Mode.AUTO_RTL and self._landing):
-            return 4
-        return 2
-
     def _param_changed(self, name: str, value: float) -> None:
-        mapper = _VEHICLE_FIELDS.get(name)
-        if mapper is not None:
-            field_name, field_value = mapper(value)
-            self.vehicle.params = replace(self.vehicle.params, **{field_name: field_value})
+        m = self.vehicle_mapping.get(name)
+        if m is not None:
+            self.vehicle.params = replace(self.vehicle.params, **{m.field: m.to_vehicle(value)})
 
     def _crashed(self, crash: CrashReport) -> None:
+        n, e = self.frame.to_local(*crash.position)
         self.say(
             Severity.EMERGENCY,
-            f"Crash detected: {crash.impact_speed:.2f} m/s into {crash.obstacle} "
-            f"at N {crash.position[0]:.2f} E {crash.position[1]:.2f}, motors off",
+            f"Crash detected: {crash.impact_speed:.2f} m/s into {crash.obstacle} at N {n:.2f} E {e:.2f}, motors off",
         )
 
-    def _enter_hold(self) -> None:
-        v = self.vehicle
-        self._hold = Setpoint.hold(v.n, v.e, v.d, v.yaw)
-        self.mode = Mode.AUTO_LOITER
-        v.setpoint = self._hold
+    # ---------------------------------------------------------- estimate
+    def _push_estimate(self) -> None:
+        """Hand the estimator's (local) error to the vehicle's loops (map frame)."""
+        est = self.estimator
+        if not est.active:
+            return
+        pe, ve = est.pos_error, est.vel_error
+        fr = self.frame
+        pn, pe_ = fr.vector_to_map(pe[0], pe[1])
+        vn, ve_ = fr.vector_to_map(ve[0], ve[1])
+        self.vehicle.set_estimate_error((pn, pe_, pe[2]), (vn, ve_, ve[2]))
 
-    def offboard_signal(self) -> bool:
-        """True while setpoints stream at > 2 Hz (see module docstring)."""
-        if len(self._sp_times) < 2:
-            return False
-        last, prev = self._sp_times[-1], self._sp_times[-2]
-        limit = min(0.5, self.params["COM_OF_LOSS_T"]) if self.params["COM_OF_LOSS_T"] > 0 else 0.5
-        return (self.time - last) <= limit and (last - prev) < 0.5
+    def truth_local(self) -> tuple[float, float, float, float, float, float]:
+        """True (north, east, down) m and velocity m/s in the local frame."""
+        n, e, d, vn, ve, vd = self.vehicle.kinematics()
+        fr = self.frame
+        ln, le = fr.to_local(n, e)
+        lvn, lve = fr.vector_to_local(vn, ve)
+        return ln, le, d, lvn, lve, vd
 
-    # ------------------------------------------------------------------- commands
+    def estimate_local(self) -> tuple[float, float, float, float, float, float]:
+        """The autopilot's estimate: (north, east, down) m and velocity m/s, local frame."""
+        n, e, d, vn, ve, vd = self.truth_local()
+        est = self.estimator
+        if not est.active:
+            return n, e, d, vn, ve, vd
+        p, v = est.pos_error, est.vel_error
+        return n + p[0], e + p[1], d + p[2], vn + v[0], ve + v[1], vd + v[2]
+
+    def reported_kinematics(self) -> tuple[float, float, float, float, float, float]:
+        """What telemetry reports: the estimate plus the estimator's white noise (one
+        sample per instant: messages sent in the same tick carry the same estimate)."""
+        t = self.vehicle.t
+        if t == self._reported_at:
+            return self._reported
+        n, e, d, vn, ve, vd = self.estimate_local()
+        w = self.estimator.sample_noise()
+        self._reported_at = t
+        self._reported = (n + w[0], e + w[1], d + w[2], vn + w[3], ve + w[4], vd + w[5])
+        return self._reported
+
+    @property
+    def yaw(self) -> float:
+        """Heading (rad from true north)."""
+        return self.frame.yaw_to_local(self.vehicle.yaw)
+
+    # ----------------------------------------------------------- flying
+    def _fly(self, sp: Setpoint) -> None:
+        """Fly a local-frame setpoint (the autopilot's own; not counted as received)."""
+        self.vehicle.setpoint = self.frame.setpoint_to_map(sp)
+
+    def _fly_offboard(self, sp: Setpoint) -> None:
+        """Fly a received local-frame setpoint (counted for the ground truth)."""
+        self.vehicle.set_setpoint(self.frame.setpoint_to_map(sp))
+
+    def _hold_here(self) -> Setpoint:
+        """A position hold at the estimated position and heading."""
+        n, e, d, *_ = self.estimate_local()
+        return Setpoint.hold(n, e, d, self.yaw)
+
+    def horizontal_distance_home(self) -> float:
+        """Estimated horizontal distance to home (m)."""
+        n, e, *_ = self.estimate_local()
+        return math.hypot(n - self.home[0], e - self.home[1])
+
+    # -------------------------------------------------------- flavour interface
+    def landed_state(self) -> int:
+        """MAV_LANDED_STATE: 1 on ground, 2 in air, 3 taking off, 4 landing."""
+        raise NotImplementedError
+
+    def heartbeat(self) -> tuple[int, int, int, int, int]:
+        """HEARTBEAT (type, autopilot, base_mode, custom_mode, system_status)."""
+        raise NotImplementedError
+
+    def sys_status_sensors(self) -> tuple[int, int, int]:
+        """SYS_STATUS (present, enabled, health) bit sets."""
+        raise NotImplementedError
+
+    def set_mode_command(
+        self, base_mode: float, custom_mode: float, custom_sub_mode: float
+    ) -> list[tuple[float, Outcome]]:
+        """MAV_CMD_DO_SET_MODE: the COMMAND_ACKs to send, as (delay s, outcome)."""
+        raise NotImplementedError
+
+    def set_mode_message(self, base_mode: int, custom_mode: int) -> Outcome:
+        """The SET_MODE message (one ACK)."""
+        raise NotImplementedError
+
     def arm(self, force: bool = False) -> Outcome:
-        """MAV_CMD_COMPONENT_ARM_DISARM(1)."""
-        v = self.vehicle
-        if v.armed:
-            return Outcome(CommandResult.ACCEPTED)
-        if v.crashed:
-            return self._deny_arm("vehicle crashed, reboot to reset")
-        if not force:
-            if v.clearance < 0.0:
-                return self._deny_arm("vehicle overlaps an obstacle")
-            if self.mode == Mode.OFFBOARD and not self.offboard_signal():
-                return self._deny_arm("no offboard signal")
-            if self.mode in (Mode.AUTO_LAND, Mode.AUTO_RTL):
-                return self._deny_arm(f"{MODE_NAMES[self.mode]} mode not armable")
-            if not v.on_ground:
-                return self._deny_arm("not landed")
-        v.arm()
-        self.armed_at = self.time
-        self.landed_at = math.nan
-        self.took_off = False
-        self.failsafe = False
-        if self.mode == Mode.AUTO_LOITER:
-            self._enter_hold()
-        self.say(Severity.INFO, "Armed by external command")
-        return Outcome(CommandResult.ACCEPTED)
-
-    def _deny_arm(self, reason: str) -> Outcome:
-        text = f"Arming denied: {reason}"
-        self.say(Severity.CRITICAL, text)
-        return Outcome(CommandResult.TEMPORARILY_REJECTED, text)  # PX4's verdict for a denied transition
+        raise NotImplementedError
 
     def disarm(self, force: bool = False) -> Outcome:
-        """MAV_CMD_COMPONENT_ARM_DISARM(0); refused in the air unless forced."""
-        v = self.vehicle
-        if not v.armed:
-            return Outcome(CommandResult.ACCEPTED)
-        if self.in_air and not force:
-            text = "Disarming denied: not landed"
-            self.say(Severity.CRITICAL, text)
-            return Outcome(CommandResult.TEMPORARILY_REJECTED, text)
-        self._disarm("Disarmed by external command")
-        return Outcome(CommandResult.ACCEPTED)
-
-    def _disarm(self, text: str) -> None:
-        self.vehicle.disarm()
-        self.armed_at = math.nan
-        self.say(Severity.INFO, text)
-        if self.mode in (Mode.AUTO_LAND, Mode.AUTO_RTL, Mode.AUTO_TAKEOFF):
-            self.mode = Mode.AUTO_LOITER
+        raise NotImplementedError
 
     def takeoff(self, altitude: float | None = None) -> Outcome:
-        """MAV_CMD_NAV_TAKEOFF to ``altitude`` m above home (None: MIS_TAKEOFF_ALT)."""
-        v = self.vehicle
-        if v.crashed:
-            return self._deny("Takeoff denied: vehicle crashed", CommandResult.TEMPORARILY_REJECTED)
-        if not v.armed:
-            return self._deny("Takeoff denied: disarmed, arm first", CommandResult.TEMPORARILY_REJECTED)
-        alt = self.params["MIS_TAKEOFF_ALT"] if altitude is None or not math.isfinite(altitude) else altitude
-        if v.params.fixed_altitude is not None:
-            alt = v.params.fixed_altitude
-        if alt <= 0.0:
-            return self._deny("Takeoff denied: altitude must be above home")
-        self._takeoff_target = -alt
-        self.mode = Mode.AUTO_TAKEOFF
-        self._hold = Setpoint.hold(v.n, v.e, -alt, v.yaw)
-        return Outcome(CommandResult.ACCEPTED)
-
-    def _deny(self, text: str, result: CommandResult = CommandResult.DENIED) -> Outcome:
-        self.say(Severity.CRITICAL, text)
-        return Outcome(result, text)
+        raise NotImplementedError
 
     def land(self) -> Outcome:
-        """MAV_CMD_NAV_LAND at the current position."""
-        return self.set_mode(Mode.AUTO_LAND)
+        raise NotImplementedError
 
     def return_to_launch(self) -> Outcome:
-        """MAV_CMD_NAV_RETURN_TO_LAUNCH."""
-        return self.set_mode(Mode.AUTO_RTL)
-
-    def set_mode(self, mode: Mode) -> Outcome:
-        """A mode change (DO_SET_MODE's verdict)."""
-        v = self.vehicle
-        if mode in _NO_RC_MODES:
-            return self._deny(
-                f"Switching to {MODE_NAMES[mode]} is currently not available", CommandResult.TEMPORARILY_REJECTED
-            )
-        if mode == self.mode:
-            return Outcome(CommandResult.ACCEPTED)
-        if mode == Mode.OFFBOARD:
-            if not self.offboard_signal():
-                return self._deny(
-                    "Switching to Offboard is currently not available", CommandResult.TEMPORARILY_REJECTED
-                )
-            self.mode = Mode.OFFBOARD
-            self.failsafe = False
-            if self._offboard_sp is not None:
-                v.setpoint = self._offboard_sp
-            return Outcome(CommandResult.ACCEPTED)
-        if mode == Mode.AUTO_TAKEOFF:
-            return self.takeoff(None)
-        if mode == Mode.AUTO_LOITER:
-            self._enter_hold()
-            return Outcome(CommandResult.ACCEPTED)
-        if mode in (Mode.AUTO_LAND, Mode.AUTO_RTL):
-            if v.crashed:
-                return self._deny(f"Switching to {MODE_NAMES[mode]} is currently not available")
-            self.mode = mode
-            self._landing = mode == Mode.AUTO_LAND
-            self._hold = Setpoint.hold(v.n, v.e, v.d, v.yaw)
-            return Outcome(CommandResult.ACCEPTED)
-        return self._deny(f"Switching to {MODE_NAMES[mode]} is currently not available", CommandResult.UNSUPPORTED)
+        raise NotImplementedError
 
     def offboard_setpoint(self, setpoint: Setpoint) -> None:
-        """A setpoint arrived (SET_POSITION_TARGET_*): feeds the signal; flown in Offboard."""
-        self._sp_times.append(self.time)
-        if len(self._sp_times) > 2:
-            del self._sp_times[0]
-        self._offboard_sp = setpoint
-        if self.mode == Mode.OFFBOARD:
-            self.vehicle.set_setpoint(setpoint)
-        else:
-            self.vehicle.setpoint_count += 1  # received (ground truth), not flown
+        """A setpoint arrived (local frame)."""
+        raise NotImplementedError
+
+    def unusable_setpoint(self) -> None:
+        """A setpoint arrived that this autopilot answers by stopping (ArduPilot)."""
+        self._last_sp_time = self.time
+        self.vehicle.setpoint_count += 1
+
+    def setpoint_from_local_ned(
+        self, frame: int, mask: int, pos: tuple[float, float, float], vel: tuple[float, float, float],
+        acc: tuple[float, float, float], yaw: float, yaw_rate: float,
+    ) -> Setpoint | str | None:  # fmt: skip
+        """Decode SET_POSITION_TARGET_LOCAL_NED as this autopilot does: a local-frame
+        Setpoint, a rejection (str: STATUSTEXT, not counted as signal) or None (a target
+        this autopilot answers by stopping, see :meth:`unusable_setpoint`)."""
+        raise NotImplementedError
+
+    def gcs_heartbeat(self, sysid: int) -> None:
+        """A HEARTBEAT from another system arrived (for GCS-loss failsafes)."""
+
+    def message_interval_result(self, msg_id: int) -> CommandResult | None:
+        """A flavour's special answer to SET_MESSAGE_INTERVAL for ``msg_id`` (None: none)."""
+        return None
+
+    def position_valid(self) -> bool:
+        """Whether the estimate is valid (LOCAL_POSITION_NED is sent)."""
+        return self.warm
+
+    def global_position(self) -> tuple[float, float, float] | None:
+        """(lat, lon, alt) of the estimate for GLOBAL_POSITION_INT, or None while the
+        flavour sends no global position (the shell then sends nothing or zeros)."""
+        return None
+
+    def relative_alt(self, down: float) -> float:
+        """GLOBAL_POSITION_INT.relative_alt (m) for an estimated local ``down``."""
+        return (self.origin_alt - down) - self.home_alt
+
+    # ---------------------------------------------------------------- step
+    def step(self, dt: float) -> None:
+        """Run the estimator and the mode logic, then one physics step of ``dt`` s."""
+        v = self.vehicle
+        if not self.warm and v.t - self.boot_time >= self.warmup_s:
+            self.warm = True
+            self._became_warm()
+        if self.estimator.active and self.estimator.step(dt):
+            self._push_estimate()
+        self._step_modes(dt)
+        was_on_ground = v.on_ground
+        v.step(dt)
+        self._after_physics(was_on_ground)
+
+    def _became_warm(self) -> None:
+        """Flavour hook: the estimate has just become valid."""
+        self.home_set = True
+
+    def _step_modes(self, dt: float) -> None:
+        raise NotImplementedError
+
+    def _after_physics(self, was_on_ground: bool) -> None:
+        raise NotImplementedError
 
     def reboot(self) -> None:
-        """Reset the vehicle to its start (the only way out of a crash)."""
+        """Reset the vehicle to its boot pose (the only way out of a crash)."""
         self.vehicle.reset()
         self.events.clear()
         self._init_state()
 
-    # ----------------------------------------------------------------------- step
-    def step(self, dt: float) -> None:
-        """Run the mode logic, then one physics step of ``dt`` s."""
-        v = self.vehicle
-        t = self.time
-        p = self.params
-        if v.armed:
-            if self.mode == Mode.OFFBOARD:
-                last = self._sp_times[-1] if self._sp_times else -math.inf
-                if t - last > p["COM_OF_LOSS_T"]:
-                    self.failsafe = True
-                    self.say(Severity.CRITICAL, "Failsafe activated")
-                    action = _FAILSAFE_ACTIONS.get(int(p["COM_OBL_RC_ACT"]), Mode.AUTO_LOITER)
-                    self.say(Severity.WARNING, f"Offboard signal lost: switching to {MODE_NAMES[action]}")
-                    if action == Mode.AUTO_LOITER:
-                        self._enter_hold()
-                    else:
-                        self.set_mode(action)
-            elif self.mode == Mode.AUTO_TAKEOFF:
-                self._fly_takeoff()
-            elif self.mode == Mode.AUTO_LAND:
-                self._fly_land()
-            elif self.mode == Mode.AUTO_RTL:
-                self._fly_return()
-        elif self.mode == Mode.OFFBOARD and not self.offboard_signal():
-            self.mode = Mode.AUTO_LOITER
-        was_on_ground = v.on_ground
-        v.step(dt)
-        if v.armed:
-            if was_on_ground and not v.on_ground and not self.took_off:
-                self.took_off = True
-                self.say(Severity.INFO, "Takeoff detected")
-            if not was_on_ground and v.on_ground:
-                self.landed_at = v.t
-                self.say(Severity.INFO, "Landing detected")
-            if v.on_ground:
-                self._auto_disarm()
-            else:
-                self.landed_at = math.nan
 
-    def _auto_disarm(self) -> None:
-        v, p = self.vehicle, self.params
-        if self.took_off or self.mode in (Mode.AUTO_LAND, Mode.AUTO_RTL):
-            if math.isnan(self.landed_at):
-                self.landed_at = v.t
-            if p["COM_DISARM_LAND"] >= 0 and v.t - self.landed_at >= p["COM_DISARM_LAND"]:
-                self._disarm("Disarmed by landing")
-        elif (
-            self.mode != Mode.AUTO_TAKEOFF
-            and p["COM_DISARM_PRFLT"] >= 0
-            and v.t - self.armed_at >= p["COM_DISARM_PRFLT"]
-        ):
-            self._disarm("Disarmed by auto preflight disarming")
+def _names() -> dict[int, str]:
+    from sim import ardupilot, px4
 
-    def _fly_takeoff(self) -> None:
-        v, p = self.vehicle, self.params
-        hold = self._hold
-        remaining = self._takeoff_target - v.d  # < 0: still below the target
-        if abs(remaining) < 0.05:
-            self.mode = Mode.AUTO_LOITER
-            self._hold = Setpoint.hold(hold.position[0], hold.position[1], self._takeoff_target, hold.yaw)
-            v.setpoint = self._hold
-            return
-        speed = min(p["MPC_TKO_SPEED"], v.params.pos_gain_z * abs(remaining) + 0.1)
-        v.setpoint = Setpoint(
-            position=(hold.position[0], hold.position[1], math.nan),
-            velocity=(0.0, 0.0, -speed if remaining < 0 else speed),
-            yaw=hold.yaw,
-        )
+    names = {int(k): v for k, v in ardupilot.MODE_NAMES.items()}
+    names.update({int(k): v for k, v in px4.MODE_NAMES.items()})
+    return names
 
-    def _fly_land(self) -> None:
-        v, p = self.vehicle, self.params
-        hold = self._hold
-        v.setpoint = Setpoint(
-            position=(hold.position[0], hold.position[1], math.nan),
-            velocity=(0.0, 0.0, p["MPC_LAND_SPEED"]),
-            yaw=hold.yaw,
-        )
 
-    def _fly_return(self) -> None:
-        v, p = self.vehicle, self.params
-        if self._landing:
-            self._fly_land()
-            return
-        dn, de = self.home[0] - v.n, self.home[1] - v.e
-        dist = math.hypot(dn, de)
-        if dist < 0.3:
-            self._landing = True
-            self._hold = Setpoint.hold(self.home[0], self.home[1], v.d, v.yaw)
-            return
-        speed = min(p["MPC_XY_CRUISE"], v.params.max_vel_xy, v.params.pos_gain_xy * dist)
-        v.setpoint = Setpoint(
-            position=(math.nan, math.nan, self._hold.position[2]),
-            velocity=(speed * dn / dist, speed * de / dist, math.nan),
-            yaw=self._hold.yaw,
-        )
+# Older imports: sim.autopilot.Autopilot / Mode / MODE_NAMES / params_from_vehicle (PX4's).
+from sim.px4 import Mode, PX4Autopilot  # noqa: E402
+
+Autopilot = PX4Autopilot
+
+if TYPE_CHECKING:
+    #: Mode names of both flavours (PX4 custom modes are >= 65536, ArduCopter's < 256).
+    MODE_NAMES: dict[int, str]
+
+
+def __getattr__(name: str) -> Any:
+    """``MODE_NAMES`` is built on first use (the flavour modules import this one)."""
+    if name == "MODE_NAMES":
+        names = _names()
+        globals()["MODE_NAMES"] = names
+        return names
+    raise AttributeError(f"module 'sim.autopilot' has no attribute {name!r}")
+
+
+def params_from_vehicle(vp: VehicleParams) -> dict[str, float]:
+    """PX4 parameter values that reproduce ``vp``."""
+    return PX4Autopilot.params_from_vehicle(vp)

@@ -4,7 +4,16 @@ Examples::
 
     haptic-cbf emulator --map paper_hallway --listen udp://127.0.0.1:14540
     haptic-cbf emulator --map paper_hallway --connect udp://127.0.0.1:14540
+    haptic-cbf emulator --autopilot ardupilot --warmup 5 --connect udp://127.0.0.1:14740
+    haptic-cbf emulator --estimator gps-sih --map-yaw 30 --boot 2,1,90 --connect udp://127.0.0.1:14540
     haptic-cbf emulator --listen tcp://127.0.0.1:5760 --listen udp://127.0.0.1:14550
+
+``--autopilot`` picks the flavour (PX4 v1.17 by default, or ArduCopter 4.7: ArduPilot
+streams nothing until asked and needs ``--warmup`` seconds, 41 by default, before it can
+arm). By default the vehicle flies the flavour's identified velocity loop and estimator
+error; ``--ideal-loop`` and ``--estimator ideal`` give the ideal double integrator.
+The autopilot boots at local (0, 0) at the map's start (or ``--boot``), knowing nothing
+of the map.
 
 MAVSDK connects to a ``--listen udp://`` emulator with ``udpout://HOST:PORT`` and
 listens for a ``--connect udp://`` one with ``udpin://0.0.0.0:PORT``. SIGINT/SIGTERM stop
@@ -37,6 +46,17 @@ def _origin(text: str) -> tuple[float, float, float]:
     return lat, lon, alt
 
 
+def _boot(text: str) -> tuple[float, float, float | None]:
+    parts = text.split(",")
+    try:
+        values = [float(x) for x in parts]
+    except ValueError:
+        values = []
+    if len(values) not in (2, 3) or not all(math.isfinite(x) for x in values):
+        raise argparse.ArgumentTypeError(f"want NORTH,EAST[,YAW_DEG] (m, m, deg in the map), got {text!r}")
+    return values[0], values[1], (math.radians(values[2]) if len(values) == 3 else None)
+
+
 def _param(text: str) -> tuple[str, float]:
     name, _sep, value = text.partition("=")
     try:
@@ -49,7 +69,7 @@ def register(subparsers: Any) -> None:
     """Add the ``emulator`` subcommand to ``haptic-cbf``."""
     p = subparsers.add_parser(
         "emulator",
-        help="run the PX4-flavoured MAVLink quadrotor emulator",
+        help="run the MAVLink quadrotor emulator (PX4 or ArduCopter flavoured)",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -68,6 +88,23 @@ def register(subparsers: Any) -> None:
         metavar="URL",
         help="send to / connect to udp://HOST:PORT or tcp://HOST:PORT (repeatable)",
     )
+    p.add_argument("--autopilot", choices=("px4", "ardupilot"), default="px4", help="autopilot flavour (default px4)")
+    p.add_argument(
+        "--estimator",
+        default=None,
+        metavar="PROFILE",
+        help="estimator error: ideal, vision, gps-sih, ardupilot-sitl (default: vision for px4, "
+        "ardupilot-sitl for ardupilot)",
+    )
+    p.add_argument("--ideal-loop", action="store_true", help="the ideal first-order velocity loop (no dead time)")
+    p.add_argument(
+        "--warmup", type=float, default=None, metavar="S", help="seconds until the estimate is valid (ardupilot: 41)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of the estimator and other random processes")
+    p.add_argument("--map-yaw", type=float, default=0.0, metavar="DEG", help="the map's x axis from true north")
+    p.add_argument(
+        "--boot", type=_boot, default=None, metavar="N,E[,YAW]", help="boot pose in the map (default: its start)"
+    )
     p.add_argument("--rate", type=float, default=200.0, help="physics rate, Hz (default 200)")
     p.add_argument("--sysid", type=int, default=1, help="MAVLink system id (default 1)")
     p.add_argument(
@@ -83,7 +120,7 @@ def register(subparsers: Any) -> None:
         action="append",
         default=[],
         metavar="NAME=VALUE",
-        help="PX4 parameter override, e.g. COM_OBL_RC_ACT=4 (repeatable)",
+        help="parameter override in the flavour's names, e.g. COM_OBL_RC_ACT=5 or GUID_TIMEOUT=0.5 (repeatable)",
     )
     p.add_argument("--fixed-altitude", action="store_true", help="pin the flight height to the map altitude")
     p.add_argument("--airborne", action="store_true", help="start armed, hovering at the map altitude")
@@ -105,8 +142,17 @@ def run_emulator(args: argparse.Namespace) -> int:
 
     if not args.listen and not args.connect:
         raise EmulatorConfigError("give at least one --listen or --connect endpoint")
+    boot = args.boot
     config = EmulatorConfig(
         map=load_map(args.map) if args.map else None,
+        autopilot=args.autopilot,
+        estimator=args.estimator,
+        realistic_loop=not args.ideal_loop,
+        warmup_s=args.warmup,
+        seed=args.seed,
+        map_yaw_deg=args.map_yaw,
+        boot_position=(boot[0], boot[1]) if boot else None,
+        boot_yaw=boot[2] if boot else None,
         rate_hz=args.rate,
         system_id=args.sysid,
         origin=args.origin,
@@ -127,7 +173,11 @@ def run_emulator(args: argparse.Namespace) -> int:
                 f"{e}" for e in ([f"listen {u}" for u in args.listen] + [f"connect {u}" for u in args.connect])
             )
             name = config.map.name if config.map else "open space"
-            print(f"haptic-cbf emulator: {name}, {config.rate_hz:g} Hz physics, {where}", file=sys.stderr, flush=True)
+            print(
+                f"haptic-cbf emulator: {config.autopilot} on {name}, {config.rate_hz:g} Hz physics, {where}",
+                file=sys.stderr,
+                flush=True,
+            )
             emu.run(stop, duration=args.duration)
             if args.record:
                 emu.vehicle.ground_truth.to_csv(args.record)

@@ -1,5 +1,5 @@
-"""The MAVLink 2 shell around :class:`sim.autopilot.Autopilot`: a PX4-flavoured vehicle
-that MAVSDK and ground stations accept.
+"""The MAVLink 2 shell around an emulated autopilot: a PX4- or ArduCopter-flavoured
+vehicle that MAVSDK and ground stations accept.
 
 One loop (a thread, or the caller in lockstep) does, per physics tick of ``1 / rate_hz``:
 read what the links have (bounded), handle it, step the autopilot and physics once,
@@ -7,20 +7,24 @@ send STATUSTEXT for new events, due delayed ACKs and due telemetry. All protocol
 (rates, the offboard timeout, the DO_SET_MODE second ACK) runs on simulated time, so
 lockstep and real time behave alike; real-time mode only adds sleeping to the wall clock.
 
-Behaviour copied from PX4 v1.17 SITL (what MAVSDK is written against):
+The autopilot's quirks live in its flavour module (:mod:`sim.px4`, :mod:`sim.ardupilot`,
+chosen by ``EmulatorConfig.autopilot``); this shell asks the flavour for its HEARTBEAT
+fields, default stream rates (PX4's onboard link profile; ArduPilot streams nothing until
+asked), which messages it streams, its parameter table and wire encoding, and the
+COMMAND_ACKs of DO_SET_MODE (PX4 two, ArduPilot one). What is common:
 
-* HEARTBEAT type 2 (quadrotor) / autopilot 12 (PX4), 1 Hz, ``custom_mode = main << 16 |
-  sub << 24``, base_mode with CUSTOM_MODE_ENABLED and SAFETY_ARMED; system_status
-  STANDBY / ACTIVE / CRITICAL (failsafe) / EMERGENCY (crashed).
-* Default rates per link: ATTITUDE 100 Hz, GLOBAL_POSITION_INT 50 Hz, LOCAL_POSITION_NED
-  30 Hz, SYS_STATUS and EXTENDED_SYS_STATE 5 Hz, VFR_HUD 4 Hz, GPS_RAW_INT / SYSTEM_TIME
-  1 Hz, HOME_POSITION / BATTERY_STATUS 0.5 Hz; SET_MESSAGE_INTERVAL changes them per link
-  (capped at the physics rate), REQUEST_MESSAGE sends one.
 * Every COMMAND_LONG / COMMAND_INT addressed to us gets a COMMAND_ACK (unknown ones
-  MAV_RESULT_UNSUPPORTED); DO_SET_MODE gets two: ACCEPTED at once, then the mode
-  switch's own verdict 10 ms later.
-* Parameters (:data:`sim.autopilot.PARAM_SPECS`) over the parameter protocol, integers
-  bytewise-encoded as PX4 does (advertised in AUTOPILOT_VERSION).
+  MAV_RESULT_UNSUPPORTED); SET_MESSAGE_INTERVAL changes a stream per link (capped at the
+  physics rate), REQUEST_MESSAGE sends one.
+* Frames: the physics and its ground truth are in the map frame; the autopilot boots at
+  local (0, 0) at the boot pose (default: the map's ``[start]``), so LOCAL_POSITION_NED,
+  setpoints, HOME_POSITION and (through ``origin``, the geodetic position of the local
+  origin) GLOBAL_POSITION_INT are in the autopilot's frame. :meth:`Emulator.local_to_map`
+  and :meth:`Emulator.map_to_local` convert.
+* Telemetry reports the autopilot's estimate (:mod:`sim.estimator`), with the accuracy it
+  reports (PX4: ESTIMATOR_STATUS, ODOMETRY covariance; both: GPS_RAW_INT h_acc).
+  Ground truth: ``emu.vehicle`` (map frame), over MAVLink SIM_STATE (ArduPilot SITL,
+  on request) or HIL_STATE_QUATERNION (PX4 SIH, on request).
 * Optional MAVLink 2 signing: outgoing frames signed; incoming unsigned frames other
   than HEARTBEAT/RADIO_STATUS and frames with a bad or replayed signature are dropped.
 
@@ -43,34 +47,39 @@ import struct
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as apm
 from pymavlink.dialects.v20 import common as mavlink
 
+from sim.ardupilot import EKF_STATUS_REPORT_ID, ArduCopterAutopilot
 from sim.autopilot import (
     FORCE_MAGIC,
-    Autopilot,
+    AutopilotBase,
     CommandResult,
     Event,
-    Mode,
+    FrameTransform,
     Outcome,
-    Params,
     Severity,
-    params_from_vehicle,
 )
+from sim.collision import CollisionMap
 from sim.errors import EmulatorConfigError
+from sim.estimator import EstimatorModel, EstimatorProfile, estimator_profile
 from sim.links import Link, PeerKey, open_link, parse_endpoint
 from sim.mavframe import FrameSpec, FrameWriter, decode_frame
-from sim.vehicle import Setpoint, Vehicle, VehicleParams, wrap_pi
+from sim.px4 import DEFAULT_RATES_HZ, FLIGHT_SW_VERSION, PX4Autopilot, setpoint_or_rejection
+from sim.vehicle import Vehicle, VehicleParams
 
 if TYPE_CHECKING:
     from companion.maps import Map
 
 __all__ = [
+    "AUTOPILOTS",
     "DEFAULT_RATES_HZ",
+    "FLIGHT_SW_VERSION",
     "Emulator",
     "EmulatorConfig",
     "EmulatorStats",
@@ -78,8 +87,8 @@ __all__ = [
 ]
 
 EARTH_RADIUS_M = 6_371_000.0
-#: PX4 v1.17.0 release as AUTOPILOT_VERSION.flight_sw_version (major, minor, patch, type 255).
-FLIGHT_SW_VERSION = (1 << 24) | (17 << 16) | (0 << 8) | 255
+#: The autopilot flavours by ``EmulatorConfig.autopilot`` name.
+AUTOPILOTS: dict[str, type[AutopilotBase]] = {"px4": PX4Autopilot, "ardupilot": ArduCopterAutopilot}
 _SIGNING_EPOCH = 1420070400  # 2015-01-01, MAVLink signing timestamps count 10 us from here
 _UNSIGNED_OK = {mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_RADIO_STATUS}
 _INPUT_BUDGET = 32 * 1024  # bytes per link per tick (a datagram counts >= 128)
@@ -93,48 +102,20 @@ _DATAGRAM_LIMIT = 1400
 _SWEEP_TICKS = 64
 
 M = mavlink
-#: Default telemetry rates on every link (Hz), PX4's onboard/offboard link profile.
-DEFAULT_RATES_HZ: dict[int, float] = {
-    M.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
-    M.MAVLINK_MSG_ID_SYS_STATUS: 5.0,
-    M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
-    M.MAVLINK_MSG_ID_ATTITUDE: 100.0,
-    M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 30.0,
-    M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 50.0,
-    M.MAVLINK_MSG_ID_VFR_HUD: 4.0,
-    M.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
-    M.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
-    M.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
-    M.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5,
-    M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 0.0,
-}
-
-_SENSORS = (
-    M.MAV_SYS_STATUS_SENSOR_3D_GYRO | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL | M.MAV_SYS_STATUS_SENSOR_3D_MAG
-    | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE | M.MAV_SYS_STATUS_SENSOR_GPS | M.MAV_SYS_STATUS_AHRS
-    | M.MAV_SYS_STATUS_SENSOR_BATTERY
+_ODOMETRY_ESTIMATOR = M.MAV_ESTIMATOR_TYPE_AUTOPILOT
+#: ESTIMATOR_STATUS.flags of a healthy EKF2 solution (attitude, velocity, position)
+_ESTIMATOR_OK = (
+    M.ESTIMATOR_ATTITUDE | M.ESTIMATOR_VELOCITY_HORIZ | M.ESTIMATOR_VELOCITY_VERT | M.ESTIMATOR_POS_HORIZ_REL
+    | M.ESTIMATOR_POS_HORIZ_ABS | M.ESTIMATOR_POS_VERT_ABS | M.ESTIMATOR_PRED_POS_HORIZ_REL
+    | M.ESTIMATOR_PRED_POS_HORIZ_ABS
 )  # fmt: skip
-_CONTROL = (
-    M.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL | M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
-    | M.MAV_SYS_STATUS_SENSOR_YAW_POSITION | M.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
-    | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
-)  # fmt: skip
-_CAPABILITIES = (
-    M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-    | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-    | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
-)  # fmt: skip
+#: Message classes beyond pymavlink's common dialect that the emulator sends.
+_EXTRA_CLASSES: dict[int, Any] = {EKF_STATUS_REPORT_ID: apm.MAVLink_ekf_status_report_message}
 
 
-def _finite_or_nan(xs: tuple[float, float, float]) -> tuple[float, float, float]:
-    """The three components as floats, NaN where not finite (NaN = "not set")."""
-    a, b, c = xs
-    isfinite = math.isfinite
-    return (
-        float(a) if isfinite(a) else math.nan,
-        float(b) if isfinite(b) else math.nan,
-        float(c) if isfinite(c) else math.nan,
-    )
+def _message_class(msg_id: int) -> Any:
+    cls = _EXTRA_CLASSES.get(msg_id) or mavlink.mavlink_map[msg_id]
+    return cls
 
 
 def load_signing_key(path: str | Path) -> bytes:
@@ -202,14 +183,35 @@ class EmulatorConfig:
     """How to build the emulated vehicle.
 
     ``map``: obstacles and start pose (None: open space, start at the origin);
+    ``autopilot``: the flavour, "px4" (PX4 v1.17) or "ardupilot" (ArduCopter 4.7);
+    ``estimator``: the estimate's error profile (a name of :data:`sim.estimator.PROFILES` or
+    an :class:`~sim.estimator.EstimatorProfile`; None: the flavour's, "vision" for PX4 and
+    "ardupilot-sitl" for ArduPilot; "ideal" for none); ``realistic_loop``: fly the
+    flavour's identified closed velocity loop (dead time, PI + drag or jerk-limited
+    shaping) instead of the ideal first-order one (ignored when ``vehicle_params`` is
+    given: those are used as they are); ``warmup_s``: simulated seconds from boot until
+    the estimate is valid (None: the flavour's, 0 for PX4, 41 for ArduPilot; a vehicle
+    that starts ``airborne`` starts warm); ``seed``: of every random process;
     ``rate_hz``: physics rate (>= 200 recommended); ``origin``: geodetic (lat deg, lon deg,
-    alt m AMSL) of the local NED origin, from which GLOBAL_POSITION_INT / HOME_POSITION are
-    computed (default: PX4 SITL's Zurich home); ``params``: PX4 parameter overrides;
-    ``fixed_altitude``: pin the flight height to the map altitude; ``airborne``: start
-    armed and hovering; ``signing_key``: 32-byte key enabling MAVLink 2 signing.
+    alt m AMSL) of the autopilot's local origin (the boot position), from which
+    GLOBAL_POSITION_INT / HOME_POSITION are computed (default: PX4 SITL's Zurich home);
+    ``params``: parameter overrides (the flavour's names); ``fixed_altitude``: pin the
+    flight height to the map altitude; ``airborne``: start armed and hovering;
+    ``signing_key``: 32-byte key enabling MAVLink 2 signing.
+
+    Placement of the map (the autopilot knows nothing of it): the vehicle boots at
+    ``boot_position`` (map north, east m; default the map's start) heading ``boot_yaw``
+    (rad in the map frame; default the start's), and the map's x axis points
+    ``map_yaw_deg`` from true north. ``home_alt_corrections`` (PX4): None follows the
+    estimator profile (on for "gps-sih", where PX4 has a GNSS to correct against).
     """
 
     map: Map | None = None
+    autopilot: str = "px4"
+    estimator: str | EstimatorProfile | None = None
+    realistic_loop: bool = True
+    warmup_s: float | None = None
+    seed: int = 0
     rate_hz: float = 200.0
     system_id: int = 1
     component_id: int = 1
@@ -220,8 +222,18 @@ class EmulatorConfig:
     airborne: bool = False
     signing_key: bytes | None = None
     record_interval: float = 0.02
+    map_yaw_deg: float = 0.0
+    boot_position: tuple[float, float] | None = None
+    boot_yaw: float | None = None
+    home_alt_corrections: bool | None = None
 
     def __post_init__(self) -> None:
+        if self.autopilot not in AUTOPILOTS:
+            raise EmulatorConfigError(
+                f"autopilot must be one of {', '.join(sorted(AUTOPILOTS))}, got {self.autopilot!r}"
+            )
+        if self.estimator is not None:
+            estimator_profile(self.estimator)  # raises for an unknown name
         if not (math.isfinite(self.rate_hz) and 20.0 <= self.rate_hz <= 2000.0):
             raise EmulatorConfigError(f"rate_hz must be in [20, 2000] Hz, got {self.rate_hz!r}")
         if not (1 <= self.system_id <= 255 and 1 <= self.component_id <= 255):
@@ -231,6 +243,19 @@ class EmulatorConfig:
             raise EmulatorConfigError(f"origin latitude/longitude out of range: {self.origin!r}")
         if self.signing_key is not None and len(self.signing_key) != 32:
             raise EmulatorConfigError("signing_key must be 32 bytes")
+        if self.warmup_s is not None and not (math.isfinite(self.warmup_s) and self.warmup_s >= 0.0):
+            raise EmulatorConfigError(f"warmup_s must be >= 0 s, got {self.warmup_s!r}")
+        if not math.isfinite(self.map_yaw_deg):
+            raise EmulatorConfigError(f"map_yaw_deg must be finite, got {self.map_yaw_deg!r}")
+        if self.boot_position is not None and not all(math.isfinite(x) for x in self.boot_position):
+            raise EmulatorConfigError(f"boot_position must be finite (north, east) m, got {self.boot_position!r}")
+        if self.boot_yaw is not None and not math.isfinite(self.boot_yaw):
+            raise EmulatorConfigError(f"boot_yaw must be finite rad, got {self.boot_yaw!r}")
+
+    @property
+    def flavour(self) -> type[AutopilotBase]:
+        """The autopilot class of ``autopilot``."""
+        return AUTOPILOTS[self.autopilot]
 
 
 @dataclass
@@ -279,7 +304,7 @@ class _LinkState:
             self.encoder.signing.sign_outgoing = True
             self.encoder.signing.link_id = index & 0xFF
             self.encoder.signing.timestamp = _signing_now()
-        for msg_id, hz in DEFAULT_RATES_HZ.items():
+        for msg_id, hz in emu.autopilot.default_rates_hz.items():
             self.set_rate(msg_id, hz, emu.config.rate_hz, 0.0)
 
     def set_rate(self, msg_id: int, hz: float, cap_hz: float, now: float) -> None:
@@ -308,7 +333,7 @@ class _Stream:
     __slots__ = ("build", "interval", "live", "msg_id", "spec")
 
     def __init__(
-        self, msg_id: int, interval: float, build: Callable[[], tuple[Any, ...]], spec: FrameSpec | None
+        self, msg_id: int, interval: float, build: Callable[[], tuple[Any, ...] | None], spec: FrameSpec | None
     ) -> None:
         self.msg_id = msg_id
         self.interval = interval
@@ -342,24 +367,52 @@ class Emulator:
         self.dt = 1.0 / cfg.rate_hz
         #: radius of the parallel of latitude through the origin (m), for east <-> longitude
         self._east_radius_m = EARTH_RADIUS_M * math.cos(math.radians(cfg.origin[0]))
-        if cfg.map is not None:
-            self.vehicle = Vehicle.from_map(
-                cfg.map,
-                params=cfg.vehicle_params,
-                airborne=cfg.airborne,
-                fixed_altitude=cfg.fixed_altitude,
-                record_interval=cfg.record_interval,
-            )
+        flavour = cfg.flavour
+        m = cfg.map
+        vp = cfg.vehicle_params
+        if vp is None:
+            vp = VehicleParams(**flavour.flavour_vehicle)
+            if cfg.realistic_loop:
+                vp = replace(vp, **flavour.identified_loop)
+        if cfg.fixed_altitude and m is not None:
+            vp = replace(vp, fixed_altitude=m.altitude_m)
+        if cfg.boot_position is not None:
+            boot = (float(cfg.boot_position[0]), float(cfg.boot_position[1]))
         else:
-            self.vehicle = Vehicle(
-                None, 0.25, params=cfg.vehicle_params, airborne=cfg.airborne, record_interval=cfg.record_interval
-            )
-        overrides = params_from_vehicle(cfg.vehicle_params) if cfg.vehicle_params is not None else {}
-        if cfg.map is not None:
-            overrides["MIS_TAKEOFF_ALT"] = cfg.map.altitude_m
+            boot = (m.start.north, m.start.east) if m is not None else (0.0, 0.0)
+        boot_yaw = cfg.boot_yaw if cfg.boot_yaw is not None else (m.start.yaw if m is not None else 0.0)
+        down = -m.altitude_m if (cfg.airborne and m is not None) else 0.0
+        #: the vehicle: physics, collisions and ground truth, in the map frame
+        self.vehicle = Vehicle(
+            CollisionMap.from_map(m) if m is not None else None,
+            m.vehicle_radius_m if m is not None else 0.25,
+            params=vp,
+            start=(boot[0], boot[1], down),
+            yaw=boot_yaw,
+            airborne=cfg.airborne,
+            record_interval=cfg.record_interval,
+        )
+        #: where the autopilot's local frame sits in the map
+        self.frame = FrameTransform(boot, math.radians(cfg.map_yaw_deg))
+        profile = estimator_profile(cfg.estimator if cfg.estimator is not None else flavour.default_estimator)
+        overrides = flavour.params_from_vehicle(vp)
+        if m is not None and flavour is PX4Autopilot:
+            overrides["MIS_TAKEOFF_ALT"] = m.altitude_m
         overrides.update(cfg.params)
-        self.params = Params(overrides)
-        self.autopilot = Autopilot(self.vehicle, self.params)
+        self.params = flavour.make_params(overrides)
+        self.autopilot: AutopilotBase = flavour(
+            self.vehicle,
+            self.params,
+            frame=self.frame,
+            estimator=EstimatorModel(profile, seed=cfg.seed),
+            warmup_s=cfg.warmup_s,
+            origin_alt=cfg.origin[2],
+            seed=cfg.seed,
+        )
+        if isinstance(self.autopilot, PX4Autopilot):
+            corrections = cfg.home_alt_corrections
+            self.autopilot.home_alt_corrections = profile.home_alt_corrections if corrections is None else corrections
+        self._streamable = flavour.streamable
         self.stats = EmulatorStats()
         self.lock = threading.RLock()
         self._links: list[_LinkState] = []
@@ -385,9 +438,11 @@ class Emulator:
             M.MAVLINK_MSG_ID_PARAM_SET: self._on_param_set,
             M.MAVLINK_MSG_ID_TIMESYNC: self._on_timesync,
             M.MAVLINK_MSG_ID_SET_MODE: self._on_set_mode,
+            M.MAVLINK_MSG_ID_HEARTBEAT: self._on_heartbeat,
         }
-        #: telemetry: message id -> its field values (pymavlink's ``*_encode`` argument order)
-        self._builders: dict[int, Callable[[], tuple[Any, ...]]] = {
+        #: telemetry: message id -> its field values (pymavlink's ``*_encode`` argument order),
+        #: or None when the autopilot would not send it now
+        self._builders: dict[int, Callable[[], tuple[Any, ...] | None]] = {
             M.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
             M.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
             M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
@@ -401,15 +456,28 @@ class Emulator:
             M.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
             M.MAVLINK_MSG_ID_BATTERY_STATUS: self._battery_status,
             M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
+            M.MAVLINK_MSG_ID_ESTIMATOR_STATUS: self._estimator_status,
+            M.MAVLINK_MSG_ID_ODOMETRY: self._odometry,
+            M.MAVLINK_MSG_ID_SIM_STATE: self._sim_state,
+            M.MAVLINK_MSG_ID_HIL_STATE_QUATERNION: self._hil_state_quaternion,
+            EKF_STATUS_REPORT_ID: self._ekf_status_report,
         }
+        if isinstance(self.autopilot, PX4Autopilot):  # ArduPilot SITL's, not PX4's
+            del self._builders[M.MAVLINK_MSG_ID_SIM_STATE], self._builders[EKF_STATUS_REPORT_ID]
+        else:  # ArduCopter sends neither (facts 13.2); HIL_STATE_QUATERNION is PX4 SIH's
+            for msg_id in (M.MAVLINK_MSG_ID_ESTIMATOR_STATUS, M.MAVLINK_MSG_ID_ODOMETRY,
+                           M.MAVLINK_MSG_ID_HIL_STATE_QUATERNION):  # fmt: skip
+                del self._builders[msg_id]
         #: input types decoded without pymavlink's byte-wise parser (see mavframe.decode_frame)
         self._rx_specs: dict[int, FrameSpec | None] = {
             msg_id: FrameSpec.of(mavlink.mavlink_map[msg_id])
             for msg_id in (*self._handlers, M.MAVLINK_MSG_ID_HEARTBEAT)
         }
-        self._encoders = {msg_id: f"{mavlink.mavlink_map[msg_id].msgname.lower()}_encode" for msg_id in self._builders}
-        self._specs: dict[int, FrameSpec | None] = {
-            msg_id: FrameSpec.of(mavlink.mavlink_map[msg_id]) for msg_id in self._builders
+        self._classes = {msg_id: _message_class(msg_id) for msg_id in self._builders}
+        self._encoders = {msg_id: f"{cls.msgname.lower()}_encode" for msg_id, cls in self._classes.items()}
+        self._specs: dict[int, FrameSpec | None] = {  # other dialects' messages go through pymavlink
+            msg_id: None if msg_id in _EXTRA_CLASSES else FrameSpec.of(self._classes[msg_id], arrays=True)
+            for msg_id in self._builders
         }
         try:
             for url in listen:
@@ -421,6 +489,13 @@ class Emulator:
         except BaseException:
             self.close()
             raise
+
+    def _message(self, ls: _LinkState, msg_id: int, values: tuple[Any, ...]) -> Any:
+        """A pymavlink message object (for signed links and array messages): through the
+        link's encoder (its ``*_encode`` fills defaults), the class for other dialects."""
+        if msg_id in _EXTRA_CLASSES:
+            return self._classes[msg_id](*values)
+        return getattr(ls.encoder, self._encoders[msg_id])(*values)
 
     # ------------------------------------------------------------------ lifecycle
     def add_link(self, link: Link) -> Link:
@@ -653,9 +728,11 @@ class Emulator:
     def _emit(self, ls: _LinkState, msg_id: int) -> None:
         """Queue one telemetry message ``msg_id`` (a key of ``_builders``) on ``ls``."""
         values = self._builders[msg_id]()
+        if values is None:
+            return
         spec = self._specs[msg_id]
         if spec is None or ls.signed:
-            self._send(ls, getattr(ls.encoder, self._encoders[msg_id])(*values))
+            self._send(ls, self._message(ls, msg_id, values))
         elif ls.link.has_peers():
             self._queue(ls, ls.writer.frame(spec, values))
 
@@ -688,11 +765,14 @@ class Emulator:
                 continue  # replaced by a rate change
             due += stream.interval
             heapq.heappush(schedule, (due if due > now else now + stream.interval, order, stream))
+            values = stream.build()
+            if values is None:
+                continue  # not sent now (e.g. no position estimate yet)
             spec = stream.spec
             if spec is None or ls.signed:
-                self._send(ls, getattr(ls.encoder, self._encoders[stream.msg_id])(*stream.build()))
+                self._send(ls, self._message(ls, stream.msg_id, values))
             else:
-                self._queue(ls, writer.frame(spec, stream.build()))
+                self._queue(ls, writer.frame(spec, values))
         ls.next_due = schedule[0][0] if schedule else math.inf
 
     def _send_statustext(self, event: Event) -> None:
@@ -734,46 +814,48 @@ class Emulator:
         east = math.radians(lon - lon0) * EARTH_RADIUS_M * math.cos(math.radians(lat0))
         return north, east
 
+    def local_to_map(self, north: float, east: float) -> tuple[float, float]:
+        """A point of the autopilot's local frame (m) in the map frame (the transform the
+        emulator uses: :attr:`frame`)."""
+        return self.frame.to_map(north, east)
+
+    def map_to_local(self, north: float, east: float) -> tuple[float, float]:
+        """A map point (m) in the autopilot's local frame."""
+        return self.frame.to_local(north, east)
+
+    def truth_map(self) -> tuple[float, float, float, float, float, float]:
+        """True (north, east, down) m and velocity m/s in the map frame (thread-safe)."""
+        with self.lock:
+            return self.vehicle.kinematics()
+
+    def truth_local(self) -> tuple[float, float, float, float, float, float]:
+        """True position and velocity in the autopilot's local frame (thread-safe)."""
+        with self.lock:
+            return self.autopilot.truth_local()
+
+    def estimate_local(self) -> tuple[float, float, float, float, float, float]:
+        """The autopilot's estimate (local frame, no reporting noise; thread-safe)."""
+        with self.lock:
+            return self.autopilot.estimate_local()
+
     # ------------------------------------------------------------------ telemetry
     def _boot_ms(self) -> int:
         return int(self.vehicle.t * 1000.0) & 0xFFFFFFFF
 
     def base_mode(self) -> int:
-        """HEARTBEAT.base_mode as PX4 fills it."""
-        ap = self.autopilot
-        base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
-        if self.vehicle.armed:
-            base |= M.MAV_MODE_FLAG_SAFETY_ARMED
-        if ap.mode.main == 4:
-            base |= M.MAV_MODE_FLAG_AUTO_ENABLED | M.MAV_MODE_FLAG_GUIDED_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
-        elif ap.mode == Mode.OFFBOARD:
-            base |= M.MAV_MODE_FLAG_GUIDED_ENABLED | M.MAV_MODE_FLAG_STABILIZE_ENABLED
-        return base
+        """HEARTBEAT.base_mode as the autopilot fills it."""
+        return self.autopilot.heartbeat()[2]
 
     def system_status(self) -> int:
-        """MAV_STATE: EMERGENCY when crashed, CRITICAL in failsafe, ACTIVE armed, STANDBY."""
-        if self.vehicle.crashed:
-            return M.MAV_STATE_EMERGENCY
-        if self.autopilot.failsafe and self.vehicle.armed:
-            return M.MAV_STATE_CRITICAL
-        return M.MAV_STATE_ACTIVE if self.vehicle.armed else M.MAV_STATE_STANDBY
+        """HEARTBEAT.system_status (MAV_STATE) as the autopilot fills it."""
+        return self.autopilot.heartbeat()[4]
 
     def _heartbeat(self) -> tuple[Any, ...]:
-        return (
-            M.MAV_TYPE_QUADROTOR,
-            M.MAV_AUTOPILOT_PX4,
-            self.base_mode(),
-            int(self.autopilot.mode),
-            self.system_status(),
-        )
+        return self.autopilot.heartbeat()
 
     def _sys_status(self) -> tuple[Any, ...]:
         v = self.vehicle
-        present = _SENSORS | _CONTROL | M.MAV_SYS_STATUS_PREARM_CHECK
-        enabled = _SENSORS | (_CONTROL if v.armed else 0) | M.MAV_SYS_STATUS_PREARM_CHECK
-        health = present
-        if v.crashed:
-            health &= ~(M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS | M.MAV_SYS_STATUS_PREARM_CHECK)
+        present, enabled, health = self.autopilot.sys_status_sensors()
         return (present, enabled, health, 250, 16200, 100 if v.armed else 0, 100, 0, 0, 0, 0, 0, 0)
 
     def _extended_sys_state(self) -> tuple[Any, ...]:
@@ -782,59 +864,90 @@ class Emulator:
     def _attitude(self) -> tuple[Any, ...]:
         v = self.vehicle
         roll, pitch = v.attitude()
-        return (self._boot_ms(), roll, pitch, v.yaw, 0.0, 0.0, v.yaw_rate)
+        return (self._boot_ms(), roll, pitch, self.autopilot.yaw, 0.0, 0.0, v.yaw_rate)
 
-    def _attitude_quaternion(self) -> tuple[Any, ...]:
-        v = self.vehicle
-        roll, pitch = v.attitude()
+    def _quaternion(self) -> tuple[float, float, float, float]:
+        roll, pitch = self.vehicle.attitude()
+        yaw = self.autopilot.yaw
         cr, sr = math.cos(roll / 2), math.sin(roll / 2)
         cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-        cy, sy = math.cos(v.yaw / 2), math.sin(v.yaw / 2)
-        q = (
+        cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+        return (
             cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
             cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy,
         )  # fmt: skip
-        return (self._boot_ms(), *q, 0.0, 0.0, v.yaw_rate)
 
-    def _local_position(self) -> tuple[Any, ...]:
-        return (self._boot_ms(), *self.vehicle.kinematics())
+    def _attitude_quaternion(self) -> tuple[Any, ...]:
+        return (self._boot_ms(), *self._quaternion(), 0.0, 0.0, self.vehicle.yaw_rate)
+
+    def _local_position(self) -> tuple[Any, ...] | None:
+        ap = self.autopilot
+        if not ap.position_valid():
+            return None  # no estimate yet: PX4 publishes none, ArduPilot sends none (probe)
+        return (self._boot_ms(), *ap.reported_kinematics())
 
     def _heading_cdeg(self) -> int:
-        return round(math.degrees(self.vehicle.yaw) * 100.0) % 36000
+        return round(math.degrees(self.autopilot.yaw) * 100.0) % 36000
 
-    def _global_position(self) -> tuple[Any, ...]:
-        n, e, d, vn, ve, vd = self.vehicle.kinematics()
+    def _global_position(self) -> tuple[Any, ...] | None:
+        ap = self.autopilot
+        if not ap.position_valid():
+            if not isinstance(ap, ArduCopterAutopilot):
+                return None
+            # ArduCopter sends it anyway: zeros before a GPS, then the EKF origin (probe)
+            if not ap.gps_found:
+                return (self._boot_ms(), 0, 0, 0, 0, 0, 0, 0, self._heading_cdeg())
+            lat, lon, alt = self.config.origin
+            return (self._boot_ms(), round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0), 0, 0, 0, 0,
+                    self._heading_cdeg())  # fmt: skip
+        n, e, d, vn, ve, vd = ap.reported_kinematics()
         lat, lon, alt = self.local_to_global(n, e, d)
         return (
-            self._boot_ms(), round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0), round(-d * 1000.0),
+            self._boot_ms(), round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0),
+            round(ap.relative_alt(d) * 1000.0),
             round(vn * 100.0), round(ve * 100.0), round(vd * 100.0), self._heading_cdeg(),
         )  # fmt: skip
 
     def _vfr_hud(self) -> tuple[Any, ...]:
         v = self.vehicle
-        speed = math.hypot(v.vn, v.ve)
-        alt = self.config.origin[2] - v.d
+        _, _, d, vn, ve, vd = self.autopilot.estimate_local()
+        speed = math.hypot(vn, ve)
+        alt = self.config.origin[2] - d
         throttle = 0 if not v.armed else min(100, max(0, round(50.0 * (1.0 - v.ad / 9.80665))))
-        return (speed, speed, round(math.degrees(v.yaw)) % 360, throttle, alt, -v.vd)
+        return (speed, speed, round(math.degrees(self.autopilot.yaw)) % 360, throttle, alt, -vd)
 
     def _gps_raw(self) -> tuple[Any, ...]:
-        v = self.vehicle
-        lat, lon, alt = self.local_to_global(v.n, v.e, v.d)
-        speed = math.hypot(v.vn, v.ve)
-        cog = round(math.degrees(math.atan2(v.ve, v.vn)) * 100.0) % 36000 if speed > 0.05 else 0
+        ap = self.autopilot
+        t_us = int(self.vehicle.t * 1e6)
+        if isinstance(ap, ArduCopterAutopilot) and not ap.gps_found:  # no receiver yet (probe)
+            return (t_us, M.GPS_FIX_TYPE_NO_FIX, 0, 0, 0, 65535, 65535, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+        n, e, d, vn, ve, _ = ap.estimate_local()
+        lat, lon, alt = self.local_to_global(n, e, d)
+        speed = math.hypot(vn, ve)
+        cog = round(math.degrees(math.atan2(ve, vn)) * 100.0) % 36000 if speed > 0.05 else 0
+        prof = ap.estimator.profile
+        h_acc, v_acc = round(prof.gps_h_acc_m * 1000.0), round(prof.gps_v_acc_m * 1000.0)
+        vel_acc = round(prof.reported_vel_mps * 1000.0)
+        if isinstance(ap, ArduCopterAutopilot):  # the SITL's simulated receiver (probe: RTK fixed, 10 sats)
+            fix, eph, epv, sats = M.GPS_FIX_TYPE_RTK_FIXED, 121, 200, 10
+        else:
+            fix, eph, epv, sats = M.GPS_FIX_TYPE_3D_FIX, 50, 80, 14
         return (
-            int(v.t * 1e6), M.GPS_FIX_TYPE_3D_FIX, round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0),
-            50, 80, round(speed * 100.0), cog, 14,
+            t_us, fix, round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0), eph, epv, round(speed * 100.0), cog,
+            sats, round(alt * 1000.0), h_acc, v_acc, vel_acc, 0, 0,
         )  # fmt: skip
 
     def _system_time(self) -> tuple[Any, ...]:
         return (int(time.time() * 1e6), self._boot_ms())
 
-    def _home_position(self) -> tuple[Any, ...]:
-        hn, he, hd = self.autopilot.home
-        lat, lon, alt = self.local_to_global(hn, he, hd)
+    def _home_position(self) -> tuple[Any, ...] | None:
+        ap = self.autopilot
+        if not ap.home_set:
+            return None  # ArduPilot: no home before the EKF origin (probe)
+        hn, he, hd = ap.home
+        lat, lon, _ = self.local_to_global(hn, he, hd)
         return (
-            round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0), hn, he, hd,
+            round(lat * 1e7), round(lon * 1e7), round(ap.home_alt * 1000.0), hn, he, hd,
             (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0, int(self.vehicle.t * 1e6),
         )  # fmt: skip
 
@@ -846,8 +959,68 @@ class Emulator:
         )  # fmt: skip
 
     def _autopilot_version(self) -> tuple[Any, ...]:
+        ap = self.autopilot
         uid = 0x5349_4D00_0000_0000 | self.config.system_id
-        return (_CAPABILITIES, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, uid, [0] * 18)
+        return (ap.capabilities, ap.flight_sw_version, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, uid, [0] * 18)
+
+    def _estimator_status(self) -> tuple[Any, ...] | None:
+        """PX4: ESTIMATOR_STATUS from EKF2 (ESTIMATOR_STATUS.hpp:59-89, facts 5.1): the
+        profile's reported accuracy as pos_horiz_accuracy (eph) / pos_vert_accuracy."""
+        ap = self.autopilot
+        if not ap.position_valid():
+            return None
+        prof = ap.estimator.profile
+        return (int(self.vehicle.t * 1e6), _ESTIMATOR_OK, 0.1, 0.1, 0.1, 0.1, 0.0, 0.0, prof.reported_pos_m,
+                prof.reported_vert_m)  # fmt: skip
+
+    def _odometry(self) -> tuple[Any, ...] | None:
+        """PX4: ODOMETRY from vehicle_odometry (ODOMETRY.hpp:58-144, facts 5.2): local
+        NED, variances on the diagonals (eph^2 / 2 per horizontal axis), the EKF's reset
+        counter, estimator type AUTOPILOT, quality 0."""
+        ap = self.autopilot
+        if not ap.position_valid():
+            return None
+        n, e, d, vn, ve, vd = ap.reported_kinematics()
+        prof = ap.estimator.profile
+        pv, vv = 0.5 * prof.reported_pos_m**2, 0.5 * prof.reported_vel_mps**2
+        pose = [0.0] * 21
+        pose[0], pose[6], pose[11] = pv, pv, prof.reported_vert_m**2
+        pose[15] = pose[18] = pose[20] = 1e-4
+        vel = [0.0] * 21
+        vel[0], vel[6], vel[11] = vv, vv, vv
+        return (
+            int(self.vehicle.t * 1e6), M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_NED, n, e, d, list(self._quaternion()),
+            vn, ve, vd, 0.0, 0.0, self.vehicle.yaw_rate, pose, vel, ap.estimator.reset_count & 0xFF,
+            _ODOMETRY_ESTIMATOR, 0,
+        )  # fmt: skip
+
+    def _sim_state(self) -> tuple[Any, ...]:
+        """ArduPilot SITL: SIM_STATE, the simulator's truth (SITL.cpp:1335-1402; the float
+        lat / lon carry degE7 too, std_dev 0; SITL README)."""
+        v = self.vehicle
+        n, e, d, vn, ve, vd = self.autopilot.truth_local()
+        lat, lon, alt = self.local_to_global(n, e, d)
+        roll, pitch = v.attitude()
+        lat_i, lon_i = round(lat * 1e7), round(lon * 1e7)
+        return (*self._quaternion(), roll, pitch, self.autopilot.yaw, v.an, v.ae, v.ad - 9.80665, 0.0, 0.0,
+                v.yaw_rate, float(lat_i), float(lon_i), alt, 0.0, 0.0, vn, ve, vd, lat_i, lon_i)  # fmt: skip
+
+    def _hil_state_quaternion(self) -> tuple[Any, ...]:
+        """PX4 SIH: HIL_STATE_QUATERNION from the ground-truth topics (SITL README: lat/lon
+        degE7, alt mm AMSL, velocity cm/s NED)."""
+        v = self.vehicle
+        n, e, d, vn, ve, vd = self.autopilot.truth_local()
+        lat, lon, alt = self.local_to_global(n, e, d)
+        speed = round(math.hypot(vn, ve) * 100.0)
+        return (int(v.t * 1e6), list(self._quaternion()), 0.0, 0.0, v.yaw_rate, round(lat * 1e7), round(lon * 1e7),
+                round(alt * 1000.0), round(vn * 100.0), round(ve * 100.0), round(vd * 100.0), speed, speed, 0, 0,
+                -1000)  # fmt: skip
+
+    def _ekf_status_report(self) -> tuple[Any, ...]:
+        ap = self.autopilot
+        assert isinstance(ap, ArduCopterAutopilot)
+        flags, vel, pos_h, pos_v, compass = ap.ekf_status()
+        return (flags, vel, pos_h, pos_v, compass, 0.0, 0.0)
 
     # ---------------------------------------------------------------- commands
     def _on_command_long(self, msg: Any, ls: _LinkState, peer: PeerKey) -> None:
@@ -879,13 +1052,13 @@ class Emulator:
         elif command == M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             self._ack(ls, msg, command, ap.return_to_launch())
         elif command == M.MAV_CMD_DO_SET_MODE:
-            self._ack(ls, msg, command, CommandResult.ACCEPTED)
-            self._ack(ls, msg, command, self._set_mode_from(p[0], p[1], p[2]), delay=0.010)
+            for delay, outcome in ap.set_mode_command(p[0], p[1], p[2]):
+                self._ack(ls, msg, command, outcome, delay=delay)
         elif command == M.MAV_CMD_SET_MESSAGE_INTERVAL:
-            self._ack(ls, msg, command, self._set_message_interval(ls, p[0], p[1]))
+            self._ack(ls, msg, command, self._set_message_interval(ls, p[0], p[1], p[2]))
         elif command == M.MAV_CMD_GET_MESSAGE_INTERVAL:
             msg_id = int(p[0]) if math.isfinite(p[0]) else -1
-            if msg_id in self._builders:
+            if self._can_stream(msg_id):
                 interval = ls.interval(msg_id)
                 us = -1 if interval is None else round(interval * 1e6)
                 self._ack(ls, msg, command, CommandResult.ACCEPTED)
@@ -894,9 +1067,8 @@ class Emulator:
                 self._ack(ls, msg, command, CommandResult.UNSUPPORTED)
         elif command == M.MAV_CMD_REQUEST_MESSAGE:
             msg_id = int(p[0]) if math.isfinite(p[0]) else -1
-            builder = self._builders.get(msg_id)
-            if builder is None:
-                self._ack(ls, msg, command, CommandResult.UNSUPPORTED)
+            if not self._can_stream(msg_id):
+                self._ack(ls, msg, command, self._unknown_message(msg_id))
             else:
                 self._ack(ls, msg, command, CommandResult.ACCEPTED)
                 self._emit(ls, msg_id)
@@ -909,35 +1081,46 @@ class Emulator:
             self._ack(ls, msg, command, CommandResult.UNSUPPORTED)
 
     def _takeoff_altitude(self, z: float, frame: int | None) -> float | None:
-        """Takeoff height above home (m) from param7 (AMSL unless a relative frame)."""
+        """Takeoff height above home (m) from param7: AMSL unless a relative frame (PX4);
+        ArduCopter forces GLOBAL_RELATIVE_ALT for COMMAND_LONG (GCS_MAVLink_Copter.cpp:643-651)."""
         if not math.isfinite(z):
             return None
-        if frame in (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
-            rel = z
-        else:
-            rel = z - self.config.origin[2]
+        relative = frame in (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+        if frame is None and isinstance(self.autopilot, ArduCopterAutopilot):
+            relative = True
+        rel = z if relative else z - self.config.origin[2]
         return rel if rel > 0.05 else None
 
-    def _set_mode_from(self, base: float, main: float, sub: float) -> Outcome:
-        if not (math.isfinite(base) and math.isfinite(main)):
-            return Outcome(CommandResult.DENIED, "bad mode")
-        if not int(base) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
-            return Outcome(CommandResult.UNSUPPORTED, "only PX4 custom modes")
-        mode = Mode.from_main_sub(int(main), int(sub) if math.isfinite(sub) else 0)
-        if mode is None:
-            return Outcome(CommandResult.UNSUPPORTED, "unknown mode")
-        return self.autopilot.set_mode(mode)
+    def _can_stream(self, msg_id: int) -> bool:
+        """Whether this flavour sends ``msg_id`` on request."""
+        return msg_id in self._builders and (self._streamable is None or msg_id in self._streamable)
 
-    def _set_message_interval(self, ls: _LinkState, msg_id_f: float, interval_us: float) -> CommandResult:
+    def _unknown_message(self, msg_id: int) -> CommandResult:
+        """PX4: UNSUPPORTED; ArduPilot: DENIED and "No ap_message for mavlink id (N)"
+        (probe; GCS_Common.cpp:3167-3214, facts 13.1)."""
+        if isinstance(self.autopilot, ArduCopterAutopilot):
+            self.autopilot.say(Severity.INFO, f"No ap_message for mavlink id ({msg_id})")
+            return CommandResult.DENIED
+        return CommandResult.UNSUPPORTED
+
+    def _set_message_interval(
+        self, ls: _LinkState, msg_id_f: float, interval_us: float, param3: float = 0.0
+    ) -> CommandResult:
         if not (math.isfinite(msg_id_f) and math.isfinite(interval_us)):
             return CommandResult.DENIED
+        ap = self.autopilot
+        if isinstance(ap, ArduCopterAutopilot) and math.isfinite(param3) and param3 != 0.0:
+            return CommandResult.DENIED  # param3 must be 0 (GCS_Common.cpp:3159-3165)
         msg_id = int(msg_id_f)
-        if msg_id not in self._builders or msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
-            return CommandResult.UNSUPPORTED
+        if not self._can_stream(msg_id) or msg_id == M.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return self._unknown_message(msg_id)
+        special = ap.message_interval_result(msg_id)
+        if special is not None:
+            return special
         if interval_us < -0.5:
             hz = 0.0
         elif interval_us < 0.5:
-            hz = DEFAULT_RATES_HZ.get(msg_id, 0.0)
+            hz = ap.default_rates_hz.get(msg_id, 0.0)
         else:
             hz = 1e6 / interval_us
         ls.set_rate(msg_id, hz, self.config.rate_hz, self.vehicle.t)
@@ -955,37 +1138,32 @@ class Emulator:
     def _on_set_mode(self, msg: Any, ls: _LinkState, peer: PeerKey) -> None:
         if not self._for_us(msg.target_system):
             return
-        custom = int(msg.custom_mode)
-        outcome = self._set_mode_from(float(msg.base_mode), float((custom >> 16) & 0xFF), float((custom >> 24) & 0xFF))
+        outcome = self.autopilot.set_mode_message(int(msg.base_mode), int(msg.custom_mode))
         self._ack(ls, msg, M.MAV_CMD_DO_SET_MODE, outcome)
+
+    def _on_heartbeat(self, msg: Any, ls: _LinkState, peer: PeerKey) -> None:
+        sysid = msg.get_srcSystem()
+        if sysid != self.config.system_id:
+            self.autopilot.gcs_heartbeat(sysid)
 
     # ---------------------------------------------------------------- setpoints
     def _on_setpoint_local(self, msg: Any, ls: _LinkState, peer: PeerKey) -> None:
-        """As PX4 v1.17's receiver: LOCAL_NED as given; BODY_NED velocity (all three or
-        none) and acceleration rotated by the heading, position ignored; other frames,
-        FORCE and empty setpoints rejected with a STATUSTEXT and not counted as signal."""
+        """Decoded as the flavour does (:meth:`AutopilotBase.setpoint_from_local_ned`)."""
         if not self._for_us(msg.target_system, msg.target_component):
             return
-        frame, mask, nan = msg.coordinate_frame, msg.type_mask, math.nan
-        if frame == M.MAV_FRAME_LOCAL_NED:  # (written out: this runs for every setpoint)
-            pos = (nan if mask & 1 else msg.x, nan if mask & 2 else msg.y, nan if mask & 4 else msg.z)
-            vel = (nan if mask & 8 else msg.vx, nan if mask & 16 else msg.vy, nan if mask & 32 else msg.vz)
-            acc = (nan if mask & 64 else msg.afx, nan if mask & 128 else msg.afy, nan if mask & 256 else msg.afz)
-        elif frame == M.MAV_FRAME_BODY_NED:
-            c, s = math.cos(self.vehicle.yaw), math.sin(self.vehicle.yaw)
-            pos = (nan, nan, nan)
-            if mask & (8 | 16 | 32):
-                vel = (nan, nan, nan)
-            else:
-                vel = (c * msg.vx - s * msg.vy, s * msg.vx + c * msg.vy, msg.vz)
-            if mask & (64 | 128 | 256):
-                acc = (nan, nan, nan)
-            else:
-                acc = (c * msg.afx - s * msg.afy, s * msg.afx + c * msg.afy, msg.afz)
+        ap = self.autopilot
+        sp = ap.setpoint_from_local_ned(
+            msg.coordinate_frame, msg.type_mask, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz),
+            (msg.afx, msg.afy, msg.afz), msg.yaw, msg.yaw_rate,
+        )  # fmt: skip
+        if isinstance(sp, str):
+            self._reject_setpoint(sp)
+        elif sp is None:
+            self.stats.setpoints_ignored += 1
+            ap.unusable_setpoint()
         else:
-            self._reject_setpoint(f"SET_POSITION_TARGET_LOCAL_NED coordinate frame {frame} unsupported")
-            return
-        self._accept_setpoint("SET_POSITION_TARGET_LOCAL_NED", mask, pos, vel, acc, msg.yaw, msg.yaw_rate)
+            self.stats.setpoints += 1
+            ap.offboard_setpoint(sp)
 
     def _on_setpoint_global(self, msg: Any, ls: _LinkState, peer: PeerKey) -> None:
         """As PX4: GLOBAL_INT (AMSL), GLOBAL_RELATIVE_ALT_INT and GLOBAL_TERRAIN_ALT_INT
@@ -1006,7 +1184,12 @@ class Emulator:
             pos = (north, east, down)
         vel = (nan if mask & 8 else msg.vx, nan if mask & 16 else msg.vy, nan if mask & 32 else msg.vz)
         acc = (nan if mask & 64 else msg.afx, nan if mask & 128 else msg.afy, nan if mask & 256 else msg.afz)
-        self._accept_setpoint("SET_POSITION_TARGET_GLOBAL_INT", mask, pos, vel, acc, msg.yaw, msg.yaw_rate)
+        sp = setpoint_or_rejection("SET_POSITION_TARGET_GLOBAL_INT", mask, pos, vel, acc, msg.yaw, msg.yaw_rate)
+        if isinstance(sp, str):
+            self._reject_setpoint(sp)
+        else:
+            self.stats.setpoints += 1
+            self.autopilot.offboard_setpoint(sp)
 
     def _reject_setpoint(self, text: str) -> None:
         """Count and report (at most once per simulated second per text) a rejected setpoint."""
@@ -1016,41 +1199,17 @@ class Emulator:
             self._rejection_texts[text] = self.vehicle.t
             self.autopilot.say(Severity.CRITICAL, text)
 
-    def _accept_setpoint(
-        self,
-        name: str,
-        mask: int,
-        pos: tuple[float, float, float],
-        vel: tuple[float, float, float],
-        acc: tuple[float, float, float],
-        yaw: float,
-        yaw_rate: float,
-    ) -> None:
-        p, v, a = _finite_or_nan(pos), _finite_or_nan(vel), _finite_or_nan(acc)
-        has_acc = a[0] == a[0] or a[1] == a[1] or a[2] == a[2]
-        if has_acc and mask & 512:
-            self._reject_setpoint(f"{name} force not supported")
-            return
-        if not (
-            has_acc or p[0] == p[0] or p[1] == p[1] or p[2] == p[2] or v[0] == v[0] or v[1] == v[1] or v[2] == v[2]
-        ):
-            self._reject_setpoint(f"{name} invalid")
-            return
-        yaw = math.nan if mask & 1024 or not math.isfinite(yaw) else wrap_pi(yaw)
-        yaw_rate = math.nan if mask & 2048 or not math.isfinite(yaw_rate) else float(yaw_rate)
-        self.stats.setpoints += 1
-        self.autopilot.offboard_setpoint(Setpoint(p, v, a, yaw, yaw_rate))
-
     # ----------------------------------------------------------------- params
-    def _param_value(self, enc: mavlink.MAVLink, name: str) -> Any:
-        spec = self.params.specs[name]
-        ptype = M.MAV_PARAM_TYPE_INT32 if spec.is_int else M.MAV_PARAM_TYPE_REAL32
+    def _param_value(self, enc: mavlink.MAVLink, name: str, index: int | None = None) -> Any:
+        """PARAM_VALUE of ``name`` in the flavour's encoding and type; ``index`` overrides
+        param_index (ArduPilot answers a read by name with 65535, probe)."""
+        params = self.params
         return enc.param_value_encode(
             name.encode("ascii"),
-            Params.encode_wire(spec, self.params[name]),
-            ptype,
-            len(self.params),
-            self.params.names.index(name),
+            params.to_wire(name),
+            params.specs[name].param_type,
+            len(params),
+            params.index(name) if index is None else index,
         )
 
     def _on_param_request_list(self, msg: Any, ls: _LinkState, peer: PeerKey) -> None:
@@ -1074,22 +1233,24 @@ class Emulator:
             return
         name = self._param_name(msg.param_id)
         if name in self.params:
-            self._send(ls, self._param_value(ls.encoder, name))
+            cast = self.params.encoding == "cast"
+            self._send(ls, self._param_value(ls.encoder, name, 65535 if cast else None))
 
     def _on_param_set(self, msg: Any, ls: _LinkState, peer: PeerKey) -> None:
         if not self._for_us(msg.target_system, msg.target_component):
             return
         name = self._param_name(msg.param_id)
+        cast = self.params.encoding == "cast"
         if name not in self.params:
-            self.autopilot.say(Severity.WARNING, f"Parameter {name} unknown")
+            if not cast:  # ArduPilot ignores unknown names silently
+                self.autopilot.say(Severity.WARNING, f"Parameter {name} unknown")
             return
-        spec = self.params.specs[name]
         try:
-            self.params.set(name, Params.decode_wire(spec, float(msg.param_value)))
+            self.params.set(name, self.params.from_wire(name, float(msg.param_value)), from_wire=True)
         except EmulatorConfigError as exc:
             self.autopilot.say(Severity.WARNING, f"Parameter rejected: {exc}")
-        # PX4 echoes the (possibly unchanged) value to every link
-        self._broadcast(lambda enc: self._param_value(enc, name))
+        # both echo the (possibly unchanged) value to every link (probe: ArduPilot too)
+        self._broadcast(lambda enc: self._param_value(enc, name, 65535 if cast else None))
 
     # ---------------------------------------------------------------- timesync
     def _on_timesync(self, msg: Any, ls: _LinkState, peer: PeerKey) -> None:

@@ -12,6 +12,7 @@ from collections.abc import Callable, Iterator
 from typing import Any
 
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.maps import Map, load_map
@@ -58,7 +59,7 @@ class MavClient:
             self.mav.signing.sign_outgoing = True
             self.mav.signing.link_id = 7
             self.mav.signing.timestamp = int((time.time() - 1420070400) * 100_000)
-        self.parser = mavlink.MAVLink(None)
+        self.parser = ardupilotmega.MAVLink(None)  # common + ArduPilot's (EKF_STATUS_REPORT)
         self.parser.robust_parsing = True
         self.received: list[Any] = []
         self.last_frame = b""
@@ -159,10 +160,8 @@ def hallway() -> Map:
     return load_map("paper_hallway")
 
 
-@pytest.fixture
-def lockstep(hallway: Map) -> Iterator[tuple[Emulator, MavClient]]:
-    """A lockstep emulator on the paper hallway with one UDP client that said hello."""
-    emu = Emulator(EmulatorConfig(map=hallway), listen=["udp://127.0.0.1:0"])
+def _lockstep(config: EmulatorConfig) -> Iterator[tuple[Emulator, MavClient]]:
+    emu = Emulator(config, listen=["udp://127.0.0.1:0"])
     client = MavClient(emu.endpoint_addresses()[0])
     client.heartbeat()
     try:
@@ -171,6 +170,25 @@ def lockstep(hallway: Map) -> Iterator[tuple[Emulator, MavClient]]:
     finally:
         client.close()
         emu.close()
+
+
+@pytest.fixture
+def lockstep(hallway: Map) -> Iterator[tuple[Emulator, MavClient]]:
+    """A lockstep emulator (default: PX4 flavour, realistic loop, vision estimator) on the
+    paper hallway with one UDP client that said hello."""
+    yield from _lockstep(EmulatorConfig(map=hallway))
+
+
+@pytest.fixture
+def lockstep_ideal(hallway: Map) -> Iterator[tuple[Emulator, MavClient]]:
+    """As ``lockstep`` with the ideal loop and estimator, for tests of exact kinematics."""
+    yield from _lockstep(EmulatorConfig(map=hallway, realistic_loop=False, estimator="ideal"))
+
+
+@pytest.fixture
+def lockstep_ardupilot(hallway: Map) -> Iterator[tuple[Emulator, MavClient]]:
+    """A lockstep ArduCopter-flavoured emulator with a 2 s estimator warm-up."""
+    yield from _lockstep(EmulatorConfig(map=hallway, autopilot="ardupilot", warmup_s=2.0))
 
 
 def fly_to_hover(emu: Emulator, client: MavClient) -> None:

@@ -98,17 +98,18 @@ def test_offboard_refused_without_setpoint_stream(hallway: Map) -> None:
     assert out.result == CommandResult.TEMPORARILY_REJECTED
     assert "Switching to Offboard is currently not available" in texts(ap)
     # one setpoint is not a stream
+    # PX4 has no rate rule: the signal is "last setpoint younger than COM_OF_LOSS_T" (facts 6.2)
     ap.offboard_setpoint(Setpoint.velocity_ned(0.5, 0.0))
-    run(ap, 0.1)
-    assert ap.set_mode(Mode.OFFBOARD).result == CommandResult.TEMPORARILY_REJECTED
-    # 1 Hz is not > 2 Hz
-    run(ap, 3.0, Setpoint.velocity_ned(0.5, 0.0), every=200)
+    run(ap, ap.params["COM_OF_LOSS_T"] + 0.01)
     assert ap.set_mode(Mode.OFFBOARD).result == CommandResult.TEMPORARILY_REJECTED
     assert ap.mode == Mode.AUTO_LOITER
+    ap.offboard_setpoint(Setpoint.velocity_ned(0.5, 0.0))
+    run(ap, 0.1)
+    assert ap.set_mode(Mode.OFFBOARD).result == CommandResult.ACCEPTED
 
 
 def test_offboard_flies_the_stream_then_failsafe_hold_after_timeout(hallway: Map) -> None:
-    ap = make(hallway)
+    ap = make(hallway, COM_OBL_RC_ACT=5)  # Hold (PX4's default is Return, see test_px4.py)
     hover(ap)
     sp = Setpoint.velocity_ned(1.0, 0.0)
     run(ap, 0.5, sp)  # 20 Hz
@@ -148,8 +149,8 @@ def test_offboard_loss_action_is_a_parameter(hallway: Map, action: int, mode: Mo
     assert ap.mode == mode
     run(ap, 15.0)
     assert ap.vehicle.on_ground
-    if mode == Mode.AUTO_RTL:
-        assert (ap.vehicle.n, ap.vehicle.e) == pytest.approx(ap.home[:2], abs=0.35)
+    if mode == Mode.AUTO_RTL:  # home is local (0, 0): where the vehicle booted
+        assert ap.truth_local()[:2] == pytest.approx(ap.home[:2], abs=0.35)
 
 
 def test_arming_denied_after_crash_until_reboot(hallway: Map) -> None:
@@ -169,9 +170,11 @@ def test_arming_denied_after_crash_until_reboot(hallway: Map) -> None:
 
 def test_params_validate() -> None:
     p = Params()
-    assert p["COM_OF_LOSS_T"] == 1.0 and p["COM_OBL_RC_ACT"] == 5
+    assert p["COM_OF_LOSS_T"] == 1.0 and p["COM_OBL_RC_ACT"] == 0 and p["NAV_RCL_ACT"] == 2  # PX4's defaults
     with pytest.raises(EmulatorConfigError):
-        p.set("COM_OBL_RC_ACT", 6)
+        p.set("COM_OBL_RC_ACT", 8)
+    with pytest.raises(EmulatorConfigError):
+        p.set("NAV_RCL_ACT", 4)
     with pytest.raises(EmulatorConfigError):
         p.set("COM_OF_LOSS_T", -1)
     with pytest.raises(EmulatorConfigError):

@@ -122,3 +122,36 @@ def test_bad_arguments_exit_with_an_error() -> None:
         timeout=60,
     )
     assert proc.returncode == 2 and "COM_OBL_RC_ACT" in proc.stderr
+
+
+def test_ardupilot_flavour_from_the_command_line() -> None:
+    """``--autopilot ardupilot``: ArduCopter's HEARTBEAT, its parameter names, nothing
+    streamed but HEARTBEAT until asked; ``--warmup`` and ``--param`` in its names."""
+    c = MavClient(None)
+    proc = start("--autopilot", "ardupilot", "--warmup", "1", "--param", "GUID_TIMEOUT=0.5", "--seed", "3",
+                 "--boot", "1,1,90", "--connect", f"udp://127.0.0.1:{c.port}")  # fmt: skip
+    try:
+        assert wait_until([c], lambda: bool(c.of_type("HEARTBEAT")), timeout=20.0)
+        hb = c.of_type("HEARTBEAT")[-1]
+        assert (hb.autopilot, hb.custom_mode) == (M.MAV_AUTOPILOT_ARDUPILOTMEGA, 0)
+        c.send(c.mav.param_request_read_encode(1, 1, b"GUID_TIMEOUT", -1))
+        assert wait_until([c], lambda: bool(c.of_type("PARAM_VALUE")), timeout=5.0)
+        pv = c.of_type("PARAM_VALUE")[-1]
+        assert (pv.param_value, pv.param_type) == (pytest.approx(0.5), M.MAV_PARAM_TYPE_REAL32)
+        assert {m.get_type() for m in c.received} <= {"HEARTBEAT", "STATUSTEXT", "PARAM_VALUE"}
+    finally:
+        code, err = finish(proc, signal.SIGINT)
+        c.close()
+    assert code == 0, err
+    assert "ardupilot" in err
+
+
+def test_bad_flavour_arguments_exit_with_an_error() -> None:
+    for extra in (["--autopilot", "inav"], ["--estimator", "rtk"], ["--boot", "1"]):
+        proc = subprocess.run(
+            [sys.executable, "-m", "sim.cli", "emulator", "--listen", "udp://127.0.0.1:1", *extra],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert proc.returncode == 2, extra

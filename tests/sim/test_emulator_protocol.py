@@ -91,9 +91,11 @@ def test_autopilot_version_and_home_on_request(lockstep: tuple[Emulator, MavClie
     assert av.capabilities & M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
     assert av.flight_sw_version == FLIGHT_SW_VERSION and av.flight_sw_version >> 16 == 0x0111
     home = c.of_type("HOME_POSITION")[-1]
-    assert (home.x, home.y) == pytest.approx((hallway.start.north, hallway.start.east))
+    # the autopilot booted at local (0, 0), the map's start; the origin is its geodetic position
+    assert (home.x, home.y) == (0.0, 0.0)
+    assert emu.local_to_map(0.0, 0.0) == (hallway.start.north, hallway.start.east)
     lat0, _, alt0 = emu.config.origin
-    assert home.latitude / 1e7 == pytest.approx(lat0 + math.degrees(1.0 / 6_371_000.0), abs=2e-7)
+    assert home.latitude / 1e7 == pytest.approx(lat0, abs=2e-7)
     assert home.altitude == round(alt0 * 1000)
 
 
@@ -127,7 +129,8 @@ def test_arm_takeoff_land_over_mavlink(lockstep: tuple[Emulator, MavClient], hal
     hb = c.of_type("HEARTBEAT")[-1]
     assert hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == 0x03040000
     gp = c.of_type("GLOBAL_POSITION_INT")[-1]
-    assert gp.relative_alt == pytest.approx(hallway.altitude_m * 1000, abs=60)
+    # the estimate after the climb: the realistic loop's dead time overshoots a little
+    assert gp.relative_alt == pytest.approx(hallway.altitude_m * 1000, abs=120)
     c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0)
     step_until(emu, [c], lambda: len(acks(c, M.MAV_CMD_COMPONENT_ARM_DISARM)) == 2, max_seconds=0.1)
     assert acks(c, M.MAV_CMD_COMPONENT_ARM_DISARM)[-1] == M.MAV_RESULT_TEMPORARILY_REJECTED
@@ -180,15 +183,18 @@ def test_do_set_mode_offboard_without_stream_two_acks(lockstep: tuple[Emulator, 
     assert emu.autopilot.mode.name == "AUTO_LOITER"
 
 
-def test_offboard_velocity_local_and_body_frames_then_stop_to_hold(lockstep: tuple[Emulator, MavClient]) -> None:
-    emu, c = lockstep
+def test_offboard_velocity_local_and_body_frames_then_stop_to_hold(
+    lockstep_ideal: tuple[Emulator, MavClient],
+) -> None:
+    emu, c = lockstep_ideal
     fly_to_hover(emu, c)
     v = emu.vehicle
     # yaw to east first (Hold keeps the heading), through a position+yaw setpoint in offboard
     mask_pos_yaw = 0b1001_1111_1000  # ignore velocity, acceleration, yaw rate
+    here = emu.truth_local()  # setpoints are in the autopilot's local frame
     hold_east = lambda: c.send(  # noqa: E731
         c.mav.set_position_target_local_ned_encode(
-            0, 1, 1, 1, mask_pos_yaw, v.n, v.e, v.d, 0, 0, 0, 0, 0, 0, math.pi / 2, 0
+            0, 1, 1, 1, mask_pos_yaw, here[0], here[1], here[2], 0, 0, 0, 0, 0, 0, math.pi / 2, 0
         )
     )
     stream(emu, c, 0.5, hold_east)
@@ -206,7 +212,7 @@ def test_offboard_velocity_local_and_body_frames_then_stop_to_hold(lockstep: tup
     assert v.vn == pytest.approx(-0.5, abs=0.03)
     assert v.n < n0
     lp = c.of_type("LOCAL_POSITION_NED")[-1]
-    assert lp.vx == pytest.approx(-0.5, abs=0.05) and lp.x == pytest.approx(v.n, abs=0.05)
+    assert lp.vx == pytest.approx(-0.5, abs=0.05) and lp.x == pytest.approx(emu.truth_local()[0], abs=0.05)
     # "stop offboard" = DO_SET_MODE Hold
     c.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 3)
     stream(emu, c, 3.0, lambda: velocity_sp(c, -0.5, 0.0, yaw=math.pi / 2))
@@ -235,7 +241,8 @@ def test_offboard_loss_failsafe_within_timeout_plus_one_step(lockstep: tuple[Emu
     assert seen_at is not None
     timeout = emu.params["COM_OF_LOSS_T"]
     assert timeout < seen_at - last_setpoint <= timeout + 2 * emu.dt + 1e-9
-    assert step_until(emu, [c], lambda: c.of_type("HEARTBEAT")[-1].custom_mode == 0x03040000, max_seconds=1.5)
+    # PX4's default offboard-loss action without RC: COM_OBL_RC_ACT 0 -> NAV_RCL_ACT 2, Return
+    assert step_until(emu, [c], lambda: c.of_type("HEARTBEAT")[-1].custom_mode == 0x05040000, max_seconds=1.5)
 
 
 def test_parameter_protocol(lockstep: tuple[Emulator, MavClient]) -> None:
@@ -247,7 +254,7 @@ def test_parameter_protocol(lockstep: tuple[Emulator, MavClient]) -> None:
     assert {m.param_count for m in values.values()} == {len(emu.params)}
     assert values["COM_OF_LOSS_T"].param_value == pytest.approx(1.0)
     assert values["COM_OBL_RC_ACT"].param_type == M.MAV_PARAM_TYPE_INT32
-    assert struct.unpack("<i", struct.pack("<f", values["COM_OBL_RC_ACT"].param_value))[0] == 5
+    assert struct.unpack("<i", struct.pack("<f", values["COM_OBL_RC_ACT"].param_value))[0] == 0  # PX4's default
     c.clear()
     c.send(c.mav.param_set_encode(1, 1, b"COM_OF_LOSS_T", 0.5, M.MAV_PARAM_TYPE_REAL32))
     bytewise_4 = struct.unpack("<f", struct.pack("<i", 4))[0]
@@ -509,8 +516,8 @@ def test_signing_key_files(tmp_path: object) -> None:
         load_signing_key(d / "missing.key")
 
 
-def test_setpoint_validation_follows_px4(lockstep: tuple[Emulator, MavClient]) -> None:
-    emu, c = lockstep
+def test_setpoint_validation_follows_px4(lockstep_ideal: tuple[Emulator, MavClient]) -> None:
+    emu, c = lockstep_ideal
     enc = c.mav.set_position_target_local_ned_encode
     c.send(enc(0, 1, 1, M.MAV_FRAME_LOCAL_OFFSET_NED, VEL_ONLY, 0, 0, 0, 1, 0, 0, 0, 0, 0, 0, 0))
     c.send(enc(0, 1, 1, 1, 0b0000_1111_1111_1111, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0))  # everything ignored
@@ -524,8 +531,9 @@ def test_setpoint_validation_follows_px4(lockstep: tuple[Emulator, MavClient]) -
     assert not emu.autopilot.offboard_signal()
     # a global setpoint: hover 1 m north of the start at 2 m relative altitude
     fly_to_hover(emu, c)
-    lat, lon, _ = emu.local_to_global(emu.vehicle.n + 1.0, emu.vehicle.e, 0.0)
-    target = (emu.vehicle.n + 1.0, emu.vehicle.e, -2.0)
+    here = emu.truth_local()
+    lat, lon, _ = emu.local_to_global(here[0] + 1.0, here[1], 0.0)
+    target = (emu.vehicle.n + 1.0, emu.vehicle.e, -2.0)  # in the map frame
     mask = 0b1001_1111_1000  # position only
     gl = c.mav.set_position_target_global_int_encode
 

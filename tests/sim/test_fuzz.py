@@ -149,7 +149,7 @@ def test_hostile_values_leave_a_sane_vehicle(hallway: Map) -> None:
         assert all(math.isfinite(x) for x in (*s.position, *s.velocity, s.yaw))
         acked = Counter(m.command for m in c.of_type("COMMAND_ACK"))
         assert acked[400] >= 20 and acked[22] >= 20 and acked[511] >= 20 and acked[512] >= 20
-        assert emu.params["COM_OBL_RC_ACT"] == 5
+        assert emu.params["COM_OBL_RC_ACT"] == 0  # the default, untouched
         assert struct.calcsize("<f") == 4
     finally:
         c.close()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import queue
+import re
 import shutil
 import subprocess
 import sys
@@ -123,7 +124,8 @@ def test_pymavlink_mavlogdump_reads_live_telemetry(hallway: Map, tmp_path: Path)
         hb = console.expect("HEARTBEAT {")
         assert "type : 2" in hb and "autopilot : 12" in hb
         gp = console.expect("GLOBAL_POSITION_INT {")
-        assert "relative_alt : 0" in gp
+        rel = re.search(r"relative_alt : (-?\d+)", gp)
+        assert rel is not None and abs(int(rel.group(1))) < 100  # on the ground (mm, the estimate's noise)
     finally:
         emu.close()
         console.close()

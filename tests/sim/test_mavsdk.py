@@ -77,8 +77,11 @@ async def fly(port: int, emu: Emulator) -> dict[str, Any]:
 
 
 def test_mavsdk_discovers_arms_takes_off_flies_offboard_and_holds(hallway: Map) -> None:
+    """The ideal loop and estimator (the emulator's defaults fly a realistic loop, whose gain
+    stays below 1 for seconds: test_flavours_mavsdk.py flies those)."""
     port = free_udp_port()
-    emu = Emulator(EmulatorConfig(map=hallway), listen=[f"udp://127.0.0.1:{port}"])
+    config = EmulatorConfig(map=hallway, realistic_loop=False, estimator="ideal")
+    emu = Emulator(config, listen=[f"udp://127.0.0.1:{port}"])
     emu.start()
     try:
         out = asyncio.run(asyncio.wait_for(fly(port, emu), 90.0))
@@ -91,8 +94,9 @@ def test_mavsdk_discovers_arms_takes_off_flies_offboard_and_holds(hallway: Map) 
     assert end.position.north_m - start.position.north_m > 1.0
     assert end.position.east_m == pytest.approx(start.position.east_m, abs=0.02)
     assert end.position.down_m == pytest.approx(-hallway.altitude_m, abs=0.05)
-    # telemetry is the emulator's own state
-    assert (end.position.north_m, end.position.east_m, end.position.down_m) == pytest.approx(out["truth"], abs=0.02)
+    # telemetry is the emulator's own state, in the autopilot's frame (local (0, 0) = the map's start)
+    truth = (*emu.map_to_local(*out["truth"][:2]), out["truth"][2])
+    assert (end.position.north_m, end.position.east_m, end.position.down_m) == pytest.approx(truth, abs=0.02)
     # the physics: first-order velocity response with tau = 1 / MPC_XY_VEL_P_ACC from rest;
     # the ground truth of the 1 m/s phase must follow x(t) = t - tau (1 - exp(-t / tau))
     gt = emu.vehicle.ground_truth
