@@ -22,8 +22,10 @@ What a companion computer meets, and this flavour does:
 * Exactly one COMMAND_ACK per command (GCS_Common.cpp:5308-5330, facts 14.1).
 * Estimator warm-up (SITL fact 3; probe): GPS found at ~10 s, EKF origin and HOME_POSITION
   at ~20 s, "EKF3 IMU0 is using GPS" and LOCAL_POSITION_NED from ~41 s; "PreArm: Need
-  Position Estimate" every 30 s before. Arming before is FAILED. ``warmup_s`` scales this
-  (the GPS and home times are 1/4 and 1/2 of it).
+  Position Estimate" every 30 s before. Arming is FAILED before ("Arm: Accels
+  inconsistent" at 10 s) except, from ~25 s, in STABILIZE (probe; SITL fact 4: a takeoff
+  then fails, "Mode change to GUIDED failed: requires position"). ``warmup_s`` scales this
+  (GPS, home and STABILIZE arming at 1/4, 1/2 and 0.6 of it).
 * Arm: ACCEPTED with "Arming motors"; refused in BRAKE, LAND, RTL ("Arm: BRAKE mode not
   armable", mode.h:844-857, 1267-1280; SITL fact 5); home is reset to the arming position
   (probe: HOME_POSITION moved after arming). Auto-disarm after DISARM_DELAY (10 s) landed.
@@ -44,8 +46,12 @@ What a companion computer meets, and this flavour does:
   BRAKE_MODE_DECEL_RATE 7.5 m/s^2, config.h:467, is an upper bound the emulator does not
   reach: it stops as from a GUID_TIMEOUT, not measured from speed) and holds (probe: 20 s
   within 3 cm).
-  LOITER holds position as BRAKE does: with the SITL's simulated RC at the stick centres
-  there is no pilot input (assumption; MAVSDK 4.1 never selects LOITER).
+  LOITER (and POSHOLD, ALT_HOLD, STABILIZE) fly the pilot's sticks, and the SITL's
+  simulated RC holds the throttle at its minimum (RC_CHANNELS chan3 1000): the copter
+  descends at the pilot's full rate and lands, then disarms after DISARM_DELAY (probe:
+  from 2 m, "SIM Hit ground at 2.42 m/s" 1.5 s after the switch). SIM_RC_THR_PWM 1500
+  makes it hold. With no RC at all (SIM_RC_FAIL=1) a landed copter gets "Radio Failsafe -
+  Disarming" (probe; not emulated).
 * RTL climbs to max(RTL_ALT, current) capped by the cone RTL_CONE_SLOPE * distance (at least
   RTL_ALT_MIN 0.3 m above current ... mode_rtl.cpp:478-513), flies home at WPNAV_SPEED,
   waits RTL_LOIT_TIME, descends at WPNAV_SPEED_DN then LAND_SPEED below LAND_ALT_LOW and
@@ -144,6 +150,8 @@ _EMULATED = {
     CopterMode.STABILIZE, CopterMode.ALT_HOLD, CopterMode.GUIDED, CopterMode.LOITER, CopterMode.RTL,
     CopterMode.LAND, CopterMode.POSHOLD, CopterMode.BRAKE,
 }  # fmt: skip
+#: modes flown from the pilot's sticks (the SITL's simulated RC)
+_PILOT_MODES = {CopterMode.LOITER, CopterMode.POSHOLD, CopterMode.ALT_HOLD, CopterMode.STABILIZE}
 #: not armable (mode.h:844-857 BRAKE, 1267-1280 LAND; RTL and AUTO likewise)
 _NOT_ARMABLE = {CopterMode.BRAKE, CopterMode.LAND, CopterMode.RTL, CopterMode.AUTO, CopterMode.SMART_RTL}
 
@@ -209,6 +217,8 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     _p("RTL_CLIMB_MIN", PARAM_INT16, 0, 0, 3000, "cm", "RTL minimum climb"),
     _p("DISARM_DELAY", PARAM_INT8, 10, 0, 127, "s", "Auto-disarm delay when landed (0: off)"),
     _p("PILOT_SPEED_UP", PARAM_INT16, 250, 50, 500, "cm/s", "Pilot climb speed"),
+    _p("PILOT_SPEED_DN", PARAM_INT16, 0, 0, 500, "cm/s", "Pilot descent speed (0: PILOT_SPEED_UP)"),
+    _p("SIM_RC_THR_PWM", PARAM_INT16, 1000, 900, 2100, "us", "Emulator: the RC throttle stick (SITL's RC: 1000)"),
     _p("SIM_CRASH_SPD", PARAM_REAL32, 1.0, 0.01, 50.0, "m/s", "Emulator: normal impact speed that is a crash"),
     _p("SIM_SHAPE_ENA", PARAM_INT8, 1, 0, 1, "", "Emulator: 1 shape velocity targets (WPNAV_ACCEL, PSC_JERK_XY)"),
     _p("SIM_SP_DELAY", PARAM_REAL32, 0.0, 0.0, 2.0, "s", "Emulator: setpoint dead time of the velocity loop"),
@@ -245,6 +255,8 @@ IDENTIFIED_LOOP: dict[str, float] = {
 TAKEOFF_DELAY_S = 3.0  # takeoff command to climb (probe 3.3 s; SITL fact 7: 2.5 s after arming)
 LAND_DETECT_S = 1.0  # LAND_DETECTOR_TRIGGER_SEC (config.h:341)
 PREARM_INTERVAL_S = 30.0  # "PreArm: ..." repeats (probe: first at 30 s)
+#: share of the warm-up before arming in STABILIZE works (probe: FAILED at 10 s, ACCEPTED at 25 s of 41)
+IMU_READY = 0.6
 BOOT_S = 2.0  # system_status BOOT (probe: BOOT at 1 s, STANDBY at 3 s)
 RTL_ALT_MIN = 0.3  # m (config.h:418)
 
@@ -448,7 +460,10 @@ class ArduCopterAutopilot(AutopilotBase):
         if v.crashed:
             return self._deny_arm("vehicle crashed, reboot to reset")
         if not force:
-            if not self.warm:
+            since = self.time - self.boot_time
+            if not self.warm and since < IMU_READY * self.warmup_s:
+                return self._deny_arm("Accels inconsistent")  # probe, 10 s after boot
+            if not self.warm and self.mode in _NEEDS_POSITION:
                 return self._deny_arm("Need Position Estimate")
             if self.mode in _NOT_ARMABLE:
                 return self._deny_arm(f"{MODE_NAMES[self.mode]} mode not armable")
@@ -629,7 +644,32 @@ class ArduCopterAutopilot(AutopilotBase):
             self._run_land()
         elif mode == CopterMode.RTL:
             self._run_rtl()
-        # LOITER / POSHOLD / ALT_HOLD / STABILIZE hold what _enter set
+        elif mode in _PILOT_MODES:
+            self._run_pilot_mode()
+
+    def _run_pilot_mode(self) -> None:
+        """LOITER / POSHOLD / ALT_HOLD / STABILIZE fly the pilot's sticks: the SITL's
+        simulated RC holds the sticks centred and the throttle at SIM_RC_THR_PWM (1000,
+        minimum): the climb rate follows the throttle outside its dead zone (about 1450-1550),
+        so with the SITL's RC the copter descends at the pilot's full rate and lands (probe:
+        LOITER from 2 m, on the ground 1.5 s later at 2.4 m/s, disarmed DISARM_DELAY later).
+        Horizontally it holds position."""
+        p = self.params
+        pwm = p["SIM_RC_THR_PWM"]
+        up = max(p["PILOT_SPEED_UP"], 50.0) / 100.0
+        down = (p["PILOT_SPEED_DN"] if p["PILOT_SPEED_DN"] > 0 else p["PILOT_SPEED_UP"]) / 100.0
+        if pwm < 1450.0:
+            rate = down * min(1.0, (1450.0 - pwm) / 450.0)  # down is positive
+        elif pwm > 1550.0:
+            rate = -up * min(1.0, (pwm - 1550.0) / 450.0)
+        else:
+            rate = 0.0
+        hold = self._hold
+        if rate == 0.0:
+            self._fly(hold)
+            return
+        self._fly(Setpoint(position=(hold.position[0], hold.position[1], math.nan), velocity=(0.0, 0.0, rate),
+                           yaw=hold.yaw))  # fmt: skip
 
     def _ground_idle(self) -> None:
         """Armed and landed: motors idle, auto-disarm after DISARM_DELAY."""

@@ -116,7 +116,7 @@ def test_estimator_warm_up(hallway: Map) -> None:
         c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
         run(emu, c, 0.05)
         assert acks(c, M.MAV_CMD_COMPONENT_ARM_DISARM) == [M.MAV_RESULT_FAILED]
-        assert "Arm: Need Position Estimate" in texts(c)
+        assert "Arm: Accels inconsistent" in texts(c)
         run(emu, c, 20.0)  # 25 s: GPS and origin
         assert c.of_type("HOME_POSITION") and c.of_type("GLOBAL_POSITION_INT")[-1].lat != 0
         assert not c.of_type("LOCAL_POSITION_NED")
@@ -125,6 +125,11 @@ def test_estimator_warm_up(hallway: Map) -> None:
         assert "PreArm: Need Position Estimate" in texts(c)
         assert not c.of_type("LOCAL_POSITION_NED")
         assert not c.of_type("SYS_STATUS")[-1].onboard_control_sensors_health & M.MAV_SYS_STATUS_PREARM_CHECK
+        set_mode(c, CopterMode.GUIDED)
+        c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)  # in GUIDED: no position yet
+        run(emu, c, 0.05)
+        assert acks(c, M.MAV_CMD_COMPONENT_ARM_DISARM)[-1] == M.MAV_RESULT_FAILED
+        assert "Arm: Need Position Estimate" in texts(c)
         run(emu, c, 7.0)  # 42 s
         assert "EKF3 IMU0 is using GPS" in texts(c) and c.of_type("LOCAL_POSITION_NED")
         assert c.of_type("EKF_STATUS_REPORT")[-1].flags == 831
@@ -206,14 +211,63 @@ def test_brake_stops_and_holds_and_ignores_setpoints(lockstep_ardupilot: tuple[E
     assert "Arm: BRAKE mode not armable" in texts(c)
 
 
-def test_loiter_holds_position(lockstep_ardupilot: tuple[Emulator, MavClient]) -> None:
+def test_loiter_with_the_sitls_rc_descends_and_lands(lockstep_ardupilot: tuple[Emulator, MavClient]) -> None:
+    """Probe: the SITL's RC holds the throttle at 1000; LOITER from 2 m was on the ground
+    1.5 s later and disarmed after DISARM_DELAY (10 s)."""
     emu, c = lockstep_ardupilot
     hover(emu, c)
-    set_mode(c, CopterMode.LOITER)
-    run(emu, c, 0.5)
     here = emu.estimate_local()
-    run(emu, c, 10.0)
-    assert math.dist(here[:3], emu.estimate_local()[:3]) < 0.05 and emu.autopilot.mode == CopterMode.LOITER
+    set_mode(c, CopterMode.LOITER)
+    t0 = emu.time
+    assert step_until(emu, [c], lambda: emu.vehicle.on_ground, max_seconds=3.0)
+    assert emu.time - t0 < 2.0
+    assert math.dist(here[:2], emu.estimate_local()[:2]) < 0.1  # straight down
+    assert step_until(emu, [c], lambda: not emu.vehicle.armed, max_seconds=13.0)
+    assert emu.time - t0 > 10.0 and emu.autopilot.mode == CopterMode.LOITER
+
+
+def test_loiter_with_the_throttle_centred_holds(hallway: Map) -> None:
+    emu = Emulator(EmulatorConfig(map=hallway, autopilot="ardupilot", warmup_s=1.0,
+                                  params={"SIM_RC_THR_PWM": 1500}), listen=["udp://127.0.0.1:0"])  # fmt: skip
+    c = MavClient(emu.endpoint_addresses()[0])
+    try:
+        c.heartbeat()
+        step_until(emu, [c], lambda: bool(c.of_type("HEARTBEAT")))
+        hover(emu, c)
+        set_mode(c, CopterMode.LOITER)
+        run(emu, c, 0.5)
+        here = emu.estimate_local()
+        run(emu, c, 10.0)
+        assert math.dist(here[:3], emu.estimate_local()[:3]) < 0.05 and emu.autopilot.mode == CopterMode.LOITER
+    finally:
+        c.close()
+        emu.close()
+
+
+def test_arming_in_stabilize_before_the_ekf_then_takeoff_fails(hallway: Map) -> None:
+    """Probe: arm FAILED "Arm: Accels inconsistent" at 10 s, ACCEPTED in STABILIZE at 25 s
+    (before the EKF at 41 s); MAVSDK's takeoff then switches to GUIDED, which fails
+    "Mode change to GUIDED failed: requires position" (SITL fact 4)."""
+    emu = Emulator(EmulatorConfig(map=hallway, autopilot="ardupilot", warmup_s=41.0), listen=["udp://127.0.0.1:0"])
+    c = MavClient(emu.endpoint_addresses()[0])
+    try:
+        c.heartbeat()
+        run(emu, c, 10.0)
+        c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        run(emu, c, 15.0)
+        c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        run(emu, c, 0.05)
+        assert acks(c, M.MAV_CMD_COMPONENT_ARM_DISARM) == [M.MAV_RESULT_FAILED, M.MAV_RESULT_ACCEPTED]
+        assert "Arm: Accels inconsistent" in texts(c)
+        set_mode(c, CopterMode.GUIDED)
+        run(emu, c, 0.05)
+        assert acks(c, M.MAV_CMD_DO_SET_MODE) == [M.MAV_RESULT_FAILED]
+        assert "Mode change to GUIDED failed: requires position" in texts(c)
+        run(emu, c, 10.0)
+        assert not emu.vehicle.armed and "Disarming motors" in texts(c)  # DISARM_DELAY
+    finally:
+        c.close()
+        emu.close()
 
 
 def test_land_disarms_once_landed(lockstep_ardupilot: tuple[Emulator, MavClient]) -> None:
