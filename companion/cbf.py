@@ -204,14 +204,15 @@ class BarrierSet:
     def __len__(self) -> int:
         return len(self.kinds)
 
-    def candidates(self, px: float, py: float, reach: float) -> np.ndarray:
+    def candidates(self, px: float, py: float, reach: float, margin: float = 0.0) -> np.ndarray:
         """Ids that may bind: all walls plus each obstacle whose centre is within
-        ``bound + n * reach + 0.5 m`` (n: its super-ellipse exponent, 1 for pillars).
-        A view of a buffer the next call overwrites: use it before calling again."""
+        ``bound + n * reach + 0.5 m + margin`` (n: its super-ellipse exponent, 1 for pillars;
+        margin: the CBF margin, m). A view of a buffer the next call overwrites: use it
+        before calling again."""
         if self._grid is None:
             return self.all_ids
         n_w = self._n_walls
-        found = self._grid.query_into(px, py, reach, _REACH_MARGIN_M, self._candidates, n_w)
+        found = self._grid.query_into(px, py, reach, _REACH_MARGIN_M + margin, self._candidates, n_w)
         return self._candidates[: n_w + found]
 
 
@@ -232,6 +233,7 @@ class CBFFilter:
         self.radius_m = float(radius if radius is not None else map.vehicle_radius_m)
         self.barriers = BarrierSet(map, self.radius_m)
         self._r_e = self.radius_m + cbf.margin_m
+        self._extra_margin = 0.0
         self._settings = np.array((cbf.p, cbf.cull_accel, self._r_e))
         # The kernel's staging area: -u_ref, then G (Fortran (m, 2)) and h for m <= _DIRECT_ROWS;
         # piqp copies them on update, so one buffer serves every tick.
@@ -266,6 +268,18 @@ class CBFFilter:
         self._direct_rows = len(self._direct) if self._lb is None else 0
 
     @property
+    def extra_margin(self) -> float:
+        """Margin (m) added to ``margin_m`` at run time (e.g. from the estimator's accuracy)."""
+        return self._extra_margin
+
+    def set_extra_margin(self, margin_m: float) -> None:
+        """Add ``margin_m`` (>= 0, finite) to every barrier's margin from the next solve on."""
+        if not (math.isfinite(margin_m) and margin_m >= 0.0):
+            raise ValueError(f"extra margin must be finite and >= 0 m, got {margin_m!r}")
+        self._extra_margin = float(margin_m)
+        self._settings[2] = self._r_e + self._extra_margin
+
+    @property
     def names(self) -> list[str]:
         """Barrier names by id."""
         return self.barriers.names
@@ -287,7 +301,8 @@ class CBFFilter:
         speed = math.hypot(velocity[0], velocity[1])
         if not (math.isfinite(a) and math.isfinite(speed)):
             return self.barriers.wall_ids  # the kernel reports the bad input
-        return self.barriers.candidates(float(position[0]), float(position[1]), (a + 2.0 * p * speed) / (p * p))
+        reach = (a + 2.0 * p * speed) / (p * p)
+        return self.barriers.candidates(float(position[0]), float(position[1]), reach, self._settings[2] - self.radius_m)
 
     def problem(
         self, position: np.ndarray, velocity: np.ndarray, u_ref: np.ndarray, *, cull: bool = True

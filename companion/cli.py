@@ -19,6 +19,7 @@ SUBCOMMAND_MODULES = (
     "companion.telemetry.cli",
     "sim.cli",
     "sim.study_cli",
+    "sim.sitl_cli",
 )
 
 

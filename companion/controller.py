@@ -6,7 +6,11 @@ measures exactly what the service flies.
 
     stylus (device frame) --rate control--> v_c --(v_c - v)/horizon--> u_ref
     u_ref --CBF-QP--> u_safe;  force law (N | PRF | CBF) --> F (world) --> device frame
-    setpoint: v_c (mode ``feedback``, the paper) or v + u_safe*horizon (``filter``, ``both``)
+    setpoint: v_c (mode ``feedback``, the paper) or the safe command (``filter``, ``both``):
+              v + u_safe*horizon for an ideal vehicle, or v_c + tau (u_safe - u_ref) for a
+              velocity loop with time constant tau (the command that makes that loop
+              accelerate at u_safe; exactly v_c when the filter does not intervene); inside
+              a barrier limited to the recovery speed.
 
 :class:`Engagement` is the operator interlock: motion commands flow only after the
 stylus has been in the dead-zone, and again only after it has returned there following
@@ -33,6 +37,7 @@ from companion.teleop import (
     world_force_to_device,
     yaw_rate_command,
 )
+from companion.vehicle_model import VelocityResponse
 
 __all__ = [
     "CommandMode",
@@ -86,11 +91,15 @@ class TeleopController:
         params: CoreParams | None = None,
         condition: Condition = Condition.CBF,
         mode: CommandMode = CommandMode.FEEDBACK,
+        response: VelocityResponse | None = None,
     ) -> None:
+        """``response``: the vehicle's identified velocity loop (None: the ideal double
+        integrator the horizon assumes, as in the simulated study)."""
         self.map = map
         self.params = params or CoreParams()
         self.condition = condition
         self.mode = mode
+        self.response = response
         self.filter = CBFFilter(map, self.params)
         radius = self.params.vehicle_radius_m or map.vehicle_radius_m
         self.prf = PRFField(MapGeometry.from_map(map), radius, self.params.force)
@@ -127,9 +136,21 @@ class TeleopController:
         if self.mode is CommandMode.FEEDBACK:
             setpoint = command.velocity
         else:
-            setpoint = safe_velocity(v, result.u, p.teleop)
+            if self.response is None:
+                setpoint = safe_velocity(v, result.u, p.teleop)
+            else:
+                tau = self.response.tau_s
+                setpoint = np.array((
+                    float(command.velocity[0]) + tau * (float(result.u[0]) - float(u_ref[0])),
+                    float(command.velocity[1]) + tau * (float(result.u[1]) - float(u_ref[1])),
+                ))  # fmt: skip
             if not (math.isfinite(setpoint[0]) and math.isfinite(setpoint[1])):
                 setpoint = np.zeros(2)
+            elif result.barrier_count and result.min_barrier < 0.0:
+                speed = math.hypot(setpoint[0], setpoint[1])
+                limit = p.cbf.recovery_speed_mps
+                if speed > limit:
+                    setpoint = setpoint * (limit / speed)
         return ControlOutput(
             velocity_setpoint=setpoint,
             yaw_rate=yaw_rate_command(ccw_pressed, cw_pressed, p.teleop),

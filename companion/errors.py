@@ -7,6 +7,8 @@ Every error the project raises on purpose derives from :class:`HapticCbfError`::
     │   └── MapError           a map file is malformed (names the file, entry and field)
     ├── DeviceError            the haptic device failed (drivers/ refines this subtree)
     ├── LinkError              the MAVLink / MAVSDK link to the vehicle failed
+    ├── EngageRefusedError          the service would not take off or enter offboard (the vehicle
+    │                          is left on the ground or holding; the message says why)
     └── EmulatorError          the built-in vehicle emulator was misused or misconfigured
 
 The control core never raises into the servo loop: a failed or infeasible QP is a
@@ -19,6 +21,7 @@ __all__ = [
     "ConfigError",
     "DeviceError",
     "EmulatorError",
+    "EngageRefusedError",
     "HapticCbfError",
     "LinkError",
     "MapError",
@@ -55,6 +58,12 @@ class DeviceError(HapticCbfError):
 
 class LinkError(HapticCbfError):
     """The link to the flight controller failed or delivered something unusable."""
+
+
+class EngageRefusedError(HapticCbfError):
+    """The service refused to take off or to hand the vehicle to the operator: the map does
+    not fit where the vehicle is, the estimator is too uncertain for the lane, the autopilot
+    did not enter offboard, ... The vehicle is left on the ground or holding."""
 
 
 class EmulatorError(HapticCbfError):

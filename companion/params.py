@@ -45,6 +45,11 @@ class CBFParams:
       deciding that a barrier cannot bind; the filter raises it when u_ref or the solution
       is larger, so culling never changes the QP's answer (see :mod:`companion.cbf`).
     - ``slack_weight``: penalty on the shared slack of the infeasible fallback QP.
+    - ``recovery_speed_mps`` (m/s): in ``filter``/``both`` mode, while the vehicle is inside
+      a barrier (b < 0), the safe command is limited to this speed: the QP's way out of a
+      deep violation asks for large accelerations (p^2 |b|), which v + tau u turns into a
+      dash towards the opposite wall; the autopilot's own acceleration limit then bounds
+      the rest.
     """
 
     p: float = 2.0
@@ -52,6 +57,7 @@ class CBFParams:
     accel_limit: float | None = None
     cull_accel: float = 10.0
     slack_weight: float = 1.0e6
+    recovery_speed_mps: float = 0.5
 
     def __post_init__(self) -> None:
         _check("cbf", "p", self.p)
@@ -60,6 +66,7 @@ class CBFParams:
             _check("cbf", "accel_limit", self.accel_limit)
         _check("cbf", "cull_accel", self.cull_accel)
         _check("cbf", "slack_weight", self.slack_weight)
+        _check("cbf", "recovery_speed_mps", self.recovery_speed_mps)
 
 
 @dataclass(frozen=True)

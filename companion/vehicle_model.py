@@ -34,6 +34,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 __all__ = [
     "SetpointHistory",
@@ -64,11 +65,51 @@ def velocity_for_acceleration(v: float, u: float, response: VelocityResponse) ->
     return v + response.tau_s * u
 
 
-class SetpointHistory:
-    """The horizontal velocity setpoints sent recently (map frame, m/s), newest last, in a
-    fixed ring of ``capacity`` entries; times are the caller's clock (s)."""
+@njit(cache=True)
+def _predict_kernel(
+    times: np.ndarray, vns: np.ndarray, ves: np.ndarray, count: int, capacity: int,
+    pn: float, pe: float, vn: float, ve: float, t_measured: float, t_target: float, tau: float, delay: float,
+) -> tuple[float, float, float, float]:  # fmt: skip
+    """See :meth:`SetpointHistory.predict` (in place of a Python loop: it runs every servo tick)."""
+    n = min(count, capacity)
+    cn, ce = vn, ve  # no setpoint recorded yet: the velocity is held
+    t = t_measured
+    t_from = t_measured - delay
+    for j in range(count - n, count):
+        i = j % capacity
+        ti = times[i]
+        if ti <= t_from:
+            cn, ce = vns[i], ves[i]
+            continue
+        t_act = ti + delay
+        if t_act >= t_target:
+            break
+        dt = t_act - t
+        if dt > 0.0:
+            decay = math.exp(-dt / tau)
+            grow = tau * (1.0 - decay)
+            pn += cn * dt + (vn - cn) * grow
+            pe += ce * dt + (ve - ce) * grow
+            vn = cn + (vn - cn) * decay
+            ve = ce + (ve - ce) * decay
+            t = t_act
+        cn, ce = vns[i], ves[i]
+    dt = t_target - t
+    if dt > 0.0:
+        decay = math.exp(-dt / tau)
+        grow = tau * (1.0 - decay)
+        pn += cn * dt + (vn - cn) * grow
+        pe += ce * dt + (ve - ce) * grow
+        vn = cn + (vn - cn) * decay
+        ve = ce + (ve - ce) * decay
+    return pn, pe, vn, ve
 
-    def __init__(self, capacity: int = 512) -> None:
+
+class SetpointHistory:
+    """The horizontal velocity setpoints sent recently (m/s), oldest first, in a fixed ring
+    of ``capacity`` entries; times are the caller's clock (s), non-decreasing."""
+
+    def __init__(self, capacity: int = 256) -> None:
         self.capacity = int(capacity)
         self._t = np.full(self.capacity, -math.inf)
         self._vn = np.zeros(self.capacity)
@@ -79,28 +120,18 @@ class SetpointHistory:
         self._t[:] = -math.inf
         self._count = 0
 
+    @property
+    def last_time(self) -> float:
+        """Time of the newest entry (-inf if empty)."""
+        return float(self._t[(self._count - 1) % self.capacity]) if self._count else -math.inf
+
     def record(self, t: float, vn: float, ve: float) -> None:
-        """The setpoint (vn, ve) m/s was decided at ``t`` s (non-decreasing times)."""
+        """The setpoint (vn, ve) m/s was decided at ``t`` s."""
         i = self._count % self.capacity
         self._t[i] = t
         self._vn[i] = vn
         self._ve[i] = ve
         self._count += 1
-
-    def _after(self, t_from: float, t_until: float) -> tuple[tuple[float, float] | None, list[tuple[float, float, float]]]:
-        """The setpoint in force at ``t_from`` (None if none was recorded by then), and the
-        ones decided after it up to ``t_until``, as (t, vn, ve) oldest first."""
-        n = min(self._count, self.capacity)
-        initial: tuple[float, float] | None = None
-        later: list[tuple[float, float, float]] = []
-        for j in range(self._count - n, self._count):
-            i = j % self.capacity
-            ti = float(self._t[i])
-            if ti <= t_from:
-                initial = (float(self._vn[i]), float(self._ve[i]))
-            elif ti <= t_until:
-                later.append((ti, float(self._vn[i]), float(self._ve[i])))
-        return initial, later
 
     def predict(
         self,
@@ -117,25 +148,11 @@ class SetpointHistory:
         Exact for piecewise-constant setpoints: over a span dt with setpoint c,
         v <- c + (v - c) e^(-dt/tau), p <- p + c dt + (v - c) tau (1 - e^(-dt/tau)).
         """
-        pn, pe = position
-        vn, ve = velocity
-        if not (t_target > t_measured):
-            return (pn, pe), (vn, ve)
-        tau, delay = response.tau_s, response.delay_s
-        initial, later = self._after(t_measured - delay, t_target - delay)
-        cn, ce = initial if initial is not None else (vn, ve)
-        t = t_measured
-        for t_decided, next_n, next_e in [*later, (t_target - delay, math.nan, math.nan)]:
-            dt = t_decided + delay - t
-            if dt > 0.0:
-                decay = math.exp(-dt / tau)
-                grow = tau * (1.0 - decay)
-                pn += cn * dt + (vn - cn) * grow
-                pe += ce * dt + (ve - ce) * grow
-                vn = cn + (vn - cn) * decay
-                ve = ce + (ve - ce) * decay
-                t += dt
-            cn, ce = next_n, next_e
+        pn, pe, vn, ve = _predict_kernel(
+            self._t, self._vn, self._ve, self._count, self.capacity,
+            float(position[0]), float(position[1]), float(velocity[0]), float(velocity[1]),
+            float(t_measured), float(t_target), response.tau_s, response.delay_s,
+        )  # fmt: skip
         return (pn, pe), (vn, ve)
 
 

@@ -4,18 +4,31 @@ Threads and tasks:
 
 - the **servo thread** (:class:`~companion.service.servo.ServoLoop`, 1 kHz): stylus, CBF,
   force, the command to fly; pings systemd's watchdog itself;
+- the **loop watchdog** thread (:class:`LoopWatchdog`): if the event loop stops beating
+  while the service flies, it stops MAVSDK's setpoint re-send itself (MAVSDK would keep
+  re-sending the last setpoint at 20 Hz); if the loop stays stuck for
+  ``safety.hang_exit_s`` the process dumps its stacks and exits, and the autopilot's
+  offboard-loss failsafe (made Hold at start) takes over;
 - **setpoint sender** (asyncio, 50 Hz): sends the servo's latest command as a NED velocity
   setpoint; a command older than ``safety.stall_s`` (a stalled servo loop) is replaced by
-  zero velocity, so MAVSDK's own 20 Hz re-sending never keeps a moving command alive;
-- **link monitor** (asyncio, 20 Hz): link loss (no telemetry for ``link_timeout_s``) stops
-  motion commands; after a loss offboard is not re-entered until the operator re-engages;
-- **flight task** (asyncio): on engagement (config ``auto_engage``, or both stylus buttons
-  held for 1 s with the stylus centred) waits for health, arms and takes off to the map's
-  altitude, primes setpoints for 1.2 s, starts offboard.
+  zero velocity;
+- **link monitor** (20 Hz): link loss (no telemetry for ``link_timeout_s``) stops the
+  setpoint re-send (``Offboard.stop``: the autopilot's own failsafe holds if the uplink is
+  dead too); once the link is back the service commands Hold explicitly (PX4 would
+  otherwise return to OFFBOARD by itself the moment setpoints resume) and waits for the
+  operator;
+- **mode monitor** (20 Hz): the vehicle leaving offboard on its own (failsafe, pilot
+  take-over) ends hand control; the service does not fight the autopilot's choice;
+- **flight task**: on engagement (config ``auto_engage``, or both stylus buttons held for
+  1 s with the stylus centred): link, health, every stream, the estimator settled, the
+  map placed and the vehicle fitting in it, take-off (or, already airborne, resume),
+  priming, offboard, and the mode checked on the vehicle. A refusal leaves the vehicle
+  on the ground or holding and waits for the next engagement.
 
-Stopping (SIGTERM/SIGINT, or ``stop``): zero force, zero velocity, offboard -> hold, flush
-telemetry, exit code 0. An unexpected exception anywhere fails safe the same way and
-returns 1, so systemd restarts the service.
+Every way out (stop, SIGTERM/SIGINT, a timeout, an exception, a lost link) ends with
+zero force, the re-send stopped, and the vehicle reported holding (PX4 Hold, ArduPilot
+LOITER) or landing within ``safety.hold_timeout_s``; an unexpected exception returns exit
+code 1 so systemd restarts the service, which then resumes at the interlock.
 """
 
 from __future__ import annotations
@@ -23,39 +36,55 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import enum
+import faulthandler
 import gc
+import json
 import logging
 import math
+import sys
+import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from companion.controller import TeleopController
-from companion.errors import HapticCbfError, LinkError
+from companion.errors import EngageRefusedError, HapticCbfError, LinkError
 from companion.maps import Map, load_map
-from companion.service.config import ServiceConfig
+from companion.placement import MapPlacement, check_fit
+from companion.service.autopilots import AutopilotQuirks
+from companion.service.config import PlacementMode, ServiceConfig
 from companion.service.link import MavsdkLink, VehicleLink
 from companion.service.sdnotify import Notifier, watchdog_interval_s
-from companion.service.servo import ServoLoop, TickRecord
-from companion.service.state import CommandBox, LinkStatus, VehicleBox
+from companion.service.servo import ServoLoop, TickRecord, margin_for
+from companion.service.state import CommandBox, LinkStatus, PlacementBox, VehicleBox
+from companion.vehicle_model import VelocityResponse
 
-__all__ = ["FlightPhase", "Service", "ServiceReport"]
+__all__ = ["FlightPhase", "LoopWatchdog", "Service", "ServiceReport"]
 
 log = logging.getLogger("haptic_cbf.service")
 
-_PRIME_S = 1.2  # setpoints streamed before offboard (PX4 wants > 2 Hz for a while)
+_PRIME_S = 1.2  # setpoints streamed before offboard (PX4 wants a live stream)
 _ENGAGE_HOLD_S = 1.0  # both buttons held this long engages
+_STREAM_GRACE_S = 3.0  # a requested stream must show up within this
+_TAKEOFF_TIMEOUT_S = 40.0
+_ARM_ATTEMPTS = 5
+_RESUME_MAX_AGE_S = 1800.0  # a saved placement older than this is not resumed
+_BRAKE_S = 1.5  # at most this long of zero-velocity setpoints before leaving offboard
+_BRAKE_SPEED = 0.15  # m/s: slow enough to hand over to the autopilot's hold
 
 
 class FlightPhase(enum.Enum):
     IDLE = "idle"  #: connected, waiting for the operator to engage
+    PREPARING = "preparing"  #: health, streams, estimator, map placement
     TAKING_OFF = "taking_off"
     PRIMING = "priming"  #: streaming setpoints before offboard
     OFFBOARD = "offboard"  #: the operator flies
-    HOLD = "hold"  #: after link loss or a stop: waits for re-engagement
+    HOLD = "hold"  #: after link loss, a failsafe, a refusal or a stop: waits for re-engagement
+    LANDING = "landing"
     STOPPING = "stopping"
 
 
@@ -73,7 +102,43 @@ class ServiceReport:
     stall_events: int = 0
     latency_p99_ms: float = math.nan
     latency_p50_ms: float = math.nan
+    refusals: list[str] = field(default_factory=list)
+    final_mode: str = ""
     events: list[tuple[float, str, str]] = field(default_factory=list)
+
+
+class LoopWatchdog:
+    """A thread that watches the event loop's heartbeat (``LinkStatus.loop_alive``).
+
+    While offboard is active and the loop has not beaten for ``stall_s``, it stops the
+    setpoint re-send itself (``link.stop_setpoints_now``) and reports it once; the service
+    then treats offboard as lost. It never touches the event loop."""
+
+    def __init__(self, link: VehicleLink, status: LinkStatus, stall_s: float, on_trip: Callable[[float], None]) -> None:
+        self.link = link
+        self.status = status
+        self.stall_s = stall_s
+        self.on_trip = on_trip
+        self.tripped_at = math.nan
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="loop-watchdog", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.02):
+            status = self.status
+            stuck = time.monotonic() - status.loop_alive
+            if status.offboard and stuck > self.stall_s and not math.isfinite(self.tripped_at):
+                self.tripped_at = time.monotonic()
+                self.link.stop_setpoints_now()
+                self.on_trip(stuck)
+            elif not status.offboard:
+                self.tripped_at = math.nan
 
 
 class Service:
@@ -93,25 +158,32 @@ class Service:
     ) -> None:
         self.config = config
         self.map = map or load_map(config.map)
+        self._controller_injected = controller is not None
         self.controller = controller or TeleopController(
             self.map, config.params, config.control.condition, config.control.mode
         )
         self.link: VehicleLink = link or MavsdkLink(
             config.vehicle.url,
             connect_timeout_s=config.vehicle.connect_timeout_s,
-            telemetry_rate_hz=config.vehicle.telemetry_rate_hz,
+            command_timeout_s=config.vehicle.command_timeout_s,
         )
         self._device = device
         self._owns_device = device is None
         self.vehicle_box = VehicleBox()
         self.command_box = CommandBox()
+        self.placement_box = PlacementBox()
         self.link_status = LinkStatus()
         self.notifier = Notifier()
         self.telemetry = telemetry
         self._on_tick = on_tick
         self.phase = FlightPhase.IDLE
         self.servo: ServoLoop | None = None
+        self.watchdog: LoopWatchdog | None = None
         self.report = ServiceReport()
+        self.quirks: AutopilotQuirks | None = None
+        self.response: VelocityResponse | None = None
+        #: the estimator settings in force (the config's, with the autopilot's assumed sigma)
+        self.estimator = config.estimator
         self._engage_requested = asyncio.Event()
         self._link_up = asyncio.Event()
         self._land_requested = asyncio.Event()
@@ -119,9 +191,13 @@ class Service:
         self._latencies = np.zeros(1 << 16)
         self._latency_count = 0
         self._yaw_setpoint = math.nan
-        self._engage_needed_after_loss = False
+        self._target_down = -self.map.altitude_m
+        self._offboard_since = math.inf
+        self._commanding = False  #: setpoints may be in MAVSDK's re-send (offboard started)
+        self._hold_after_link_return = False
         self._buttons_since = math.inf
         self._loop: asyncio.AbstractEventLoop | None = None
+        self._watchdog_trip: float = math.nan
 
     # ------------------------------------------------------------- control
     def request_engage(self) -> None:
@@ -140,6 +216,16 @@ class Service:
     @property
     def device(self) -> Any:
         return self._device
+
+    def vehicle_in_map(self) -> tuple[np.ndarray, float] | None:
+        """The vehicle's reported position (m) and heading (rad) in the map frame, or None
+        before the map is placed or a position has arrived (what a pilot's display shows)."""
+        placement = self.placement_box.get()
+        snap = self.vehicle_box.snapshot()
+        if placement is None or not math.isfinite(snap.position[0]):
+            return None
+        n, e = placement.to_map(float(snap.position[0]), float(snap.position[1]))
+        return np.array((n, e)), placement.yaw_to_map(snap.yaw)
 
     def _tick_hook(self, record: TickRecord) -> None:
         sample = self.servo._last_sample if self.servo is not None else None
@@ -165,6 +251,7 @@ class Service:
         self._stop = stop or asyncio.Event()
         tasks: list[asyncio.Task[None]] = []
         failure: BaseException | None = None
+        heartbeat = asyncio.create_task(self._loop_heartbeat(), name="loop heartbeat")
         try:
             if self._device is None:
                 from drivers import open_device
@@ -173,13 +260,21 @@ class Service:
             self.notifier.status("connecting to the autopilot")
             await self.link.connect(self.vehicle_box)
             self.link_status.autopilot = self.link.autopilot
+            self.quirks = self.link.quirks
             self._event("info", f"connected to {self.link.autopilot} at {self.config.vehicle.url}")
-            self.controller.warm_up()  # JIT compile before the 1 kHz thread needs it
+            await self._configure_vehicle()
+            controller = self.controller
+            if not self._controller_injected:
+                controller.response = self.response  # the identified loop of this autopilot
+            controller.warm_up()  # JIT compile before the 1 kHz thread needs it
             self.servo = ServoLoop(
-                self._device, self.controller, self.vehicle_box, self.command_box, self.link_status,
-                self.config.control, self.config.safety, notifier=self.notifier,
+                self._device, controller, self.vehicle_box, self.command_box, self.link_status,
+                self.config.control, self.config.safety, placement_box=self.placement_box,
+                estimator=self.estimator, response=self.response, notifier=self.notifier,
                 watchdog_interval_s=watchdog_interval_s(), on_tick=self._tick_hook,
             )  # fmt: skip
+            self.watchdog = LoopWatchdog(self.link, self.link_status, self.config.safety.loop_stall_s, self._on_trip)
+            self.watchdog.start()
             # Everything allocated so far (MAVSDK, numba, the map) is long-lived: move it out
             # of the collector's sight so full collections stay short during flight.
             gc.collect()
@@ -188,6 +283,7 @@ class Service:
             tasks = [
                 asyncio.create_task(self._sender(), name="setpoint sender"),
                 asyncio.create_task(self._link_monitor(), name="link monitor"),
+                asyncio.create_task(self._mode_monitor(), name="mode monitor"),
                 asyncio.create_task(self._flight(), name="flight"),
                 asyncio.create_task(self._servo_monitor(), name="servo monitor"),
                 asyncio.create_task(self._lander(), name="lander"),
@@ -196,9 +292,7 @@ class Service:
                 self.request_engage()
             self.notifier.ready("flying by hand" if self.config.control.auto_engage else "waiting for the operator")
             waiter = asyncio.create_task(self._stop.wait(), name="stop")
-            done, _ = await asyncio.wait(
-                [waiter, *tasks], timeout=duration_s, return_when=asyncio.FIRST_COMPLETED
-            )
+            done, _ = await asyncio.wait([waiter, *tasks], timeout=duration_s, return_when=asyncio.FIRST_COMPLETED)
             waiter.cancel()
             for task in done:
                 if task is not waiter and not task.cancelled() and task.exception() is not None:
@@ -212,6 +306,11 @@ class Service:
             failure = exc
         finally:
             await self._shutdown(tasks)
+            heartbeat.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await heartbeat
+            if self.config.safety.hang_exit_s:
+                faulthandler.cancel_dump_traceback_later()
         if failure is not None:
             self.report.exit_code = 1
             self.report.reason = f"{type(failure).__name__}: {failure}"
@@ -220,30 +319,97 @@ class Service:
             self.report.reason = self.report.reason or "stopped"
         return self.report
 
+    async def _loop_heartbeat(self) -> None:
+        """Proves the event loop alive to the watchdog thread and, with ``hang_exit_s``, to
+        faulthandler (which dumps every stack and exits if the beats stop)."""
+        hang = self.config.safety.hang_exit_s
+        while True:
+            self.link_status.loop_alive = time.monotonic()
+            if hang:
+                faulthandler.dump_traceback_later(hang, exit=True, file=sys.stderr)
+            await asyncio.sleep(0.02)
+
+    def _on_trip(self, stuck_s: float) -> None:
+        """Loop watchdog (its own thread): the re-send is stopped; the loop learns it later."""
+        self._watchdog_trip = time.monotonic()
+        log.error("event loop stuck for %.0f ms while flying: setpoint re-send stopped", stuck_s * 1e3)
+
+    # ----------------------------------------------------------- configure
+    async def _configure_vehicle(self) -> None:
+        """Streams, failsafe parameters and the velocity model for this autopilot."""
+        quirks = self.quirks
+        assert quirks is not None
+        cfg = self.config.vehicle
+        self.response = VelocityResponse(
+            cfg.velocity_tau_s if cfg.velocity_tau_s is not None else quirks.velocity.tau_s,
+            cfg.velocity_delay_s if cfg.velocity_delay_s is not None else quirks.velocity.delay_s,
+        )
+        est = self.config.estimator
+        if est.position_sigma_m is None and quirks.assumed_sigma is not None:
+            sigma_p, sigma_v = quirks.assumed_sigma
+            self.estimator = replace(est, position_sigma_m=sigma_p, velocity_sigma_mps=est.velocity_sigma_mps or sigma_v)
+            self._event("info", f"{quirks.display_name} reports no metric estimator accuracy: assuming "
+                                f"{sigma_p:g} m / {sigma_v:g} m/s (1 sigma) while it reports a healthy solution")  # fmt: skip
+        for stream in quirks.streams:
+            if stream.msg_id == 0:
+                continue  # HEARTBEAT: always sent, at the autopilot's own rate
+            rate = stream.rate_hz or cfg.telemetry_rate_hz
+            try:
+                result = await self.link.request_message(stream.msg_id, rate)
+            except LinkError as exc:
+                self._event("warning", f"requesting {stream.name} at {rate:g} Hz: {exc}")
+                continue
+            if result != 0:
+                self._event("warning", f"{quirks.display_name} answered MAV_RESULT {result} to {stream.name} at {rate:g} Hz")
+        await self._check_failsafe_params()
+        self._event(
+            "info",
+            f"velocity loop model: tau {self.response.tau_s:.2f} s, dead time {self.response.delay_s:.2f} s"
+            f" ({'config' if cfg.velocity_tau_s is not None else quirks.display_name + ' SITL identification'})",
+        )
+
+    async def _check_failsafe_params(self) -> None:
+        quirks = self.quirks
+        assert quirks is not None
+        loss = self.config.vehicle.offboard_loss_timeout_s
+        for param in quirks.failsafe_params:
+            value = await self.link.get_param(param.name, param.is_float)
+            if param.ok(value, loss):
+                self._event("info", f"{param.name} = {value:g}: ok ({param.meaning})")
+                continue
+            wanted = param.wanted(loss)
+            if not self.config.vehicle.set_failsafe_params:
+                raise EngageRefusedError(
+                    f"{quirks.display_name} parameter {param.name} = {value:g} is unsafe for this service "
+                    f"({param.meaning}); set it to {wanted:g}, or set vehicle.set_failsafe_params = true"
+                )
+            await self.link.set_param(param.name, wanted, param.is_float)
+            readback = await self.link.get_param(param.name, param.is_float)
+            if not param.ok(readback, loss):
+                raise EngageRefusedError(f"{param.name}: set to {wanted:g}, but the autopilot reports {readback:g}")
+            self._event("info", f"{param.name}: {value:g} -> {readback:g} ({param.meaning})")
+
+    # ---------------------------------------------------------------- exits
     async def _shutdown(self, tasks: list[asyncio.Task[None]]) -> None:
-        """Zero force, zero velocity, hold; then release everything."""
+        """Zero force, stop the re-send, leave the vehicle holding; then release everything."""
+        was = self.phase
         self.phase = FlightPhase.STOPPING
         self.notifier.stopping()
         if self.servo is not None:
             self.servo.stop()
         for task in tasks:
             task.cancel()
-        for task in tasks:
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await task
+        if tasks:
+            await asyncio.wait(tasks, timeout=2.0)
         if self._device is not None:
             with contextlib.suppress(Exception):
                 self._device.zero_force()
-        if self.link_status.connected and self.link_status.offboard:
-            with contextlib.suppress(LinkError, Exception):
-                for _ in range(5):
-                    await self.link.send_velocity(0.0, 0.0, 0.0, self._yaw_deg())
-                    await asyncio.sleep(0.02)
-                await self.link.stop_offboard()
-                self._event("info", "offboard stopped: vehicle holding")
-            self.link_status.offboard = False
         with contextlib.suppress(Exception):
-            await self.link.close()
+            await asyncio.wait_for(self._leave_holding(was, "stopping"), self.config.safety.hold_timeout_s + 8.0)
+        if self.watchdog is not None:
+            self.watchdog.stop()
+        with contextlib.suppress(Exception):
+            await asyncio.wait_for(self.link.close(), 5.0)
         if self.telemetry is not None:
             with contextlib.suppress(Exception):
                 self.telemetry.close()
@@ -257,12 +423,75 @@ class Service:
             self.report.events.extend(self.servo.events)
         self.report.setpoints_sent = self.link_status.setpoints_sent
         self.report.zero_setpoints_sent = self.link_status.zero_setpoints_sent
+        self.report.final_mode = self.vehicle_box.snapshot().mode
         n = min(self._latency_count, len(self._latencies))
         if n:
             self.report.latency_p50_ms = float(np.percentile(self._latencies[:n], 50) * 1e3)
             self.report.latency_p99_ms = float(np.percentile(self._latencies[:n], 99) * 1e3)
         self.report.events.sort(key=lambda e: e[0])
         self.notifier.close()
+
+    async def _brake(self) -> None:
+        """Zero-velocity setpoints until the vehicle is slow (at most ``_BRAKE_S``), while the
+        link is up and offboard is active: the quickest stop of both autopilots' loops."""
+        if not (self._commanding and self.link_status.connected):
+            return
+        deadline = time.monotonic() + _BRAKE_S
+        with contextlib.suppress(LinkError):
+            while time.monotonic() < deadline:
+                await self.link.send_velocity(0.0, 0.0, 0.0, self._yaw_deg())
+                snap = self.vehicle_box.snapshot()
+                if time.monotonic() - snap.received < 0.2 and float(np.hypot(*snap.velocity[:2])) < _BRAKE_SPEED:
+                    break
+                await asyncio.sleep(0.02)
+
+    async def _leave_holding(self, was: FlightPhase, why: str) -> None:
+        """Every way out: stop MAVSDK's re-send and make the vehicle hold (PX4 Hold, ArduPilot
+        LOITER), or leave it landing / on the ground; report what it does."""
+        quirks = self.quirks
+        if quirks is None:
+            return
+        start = time.monotonic()
+        hold_timeout = self.config.safety.hold_timeout_s
+        snap = self.vehicle_box.snapshot()
+        if self._commanding:
+            if self.link_status.connected:
+                await self._brake()
+                try:
+                    await self.link.stop_offboard()
+                except LinkError as exc:
+                    self._event("warning", f"{why}: leaving offboard: {exc}")
+            else:
+                await asyncio.get_running_loop().run_in_executor(None, self.link.stop_setpoints_now)
+            self._commanding = False
+            self.link_status.offboard = False
+        elif (
+            self.link_status.connected and snap.in_air and not quirks.is_holding(snap.mode)
+            and snap.mode not in quirks.landing_modes
+        ):  # fmt: skip
+            # e.g. airborne after a take-off the service did not hand over (ArduPilot hovers
+            # in GUIDED with no setpoints)
+            with contextlib.suppress(LinkError):
+                await self.link.set_mode(quirks.hold_mode)
+        # the vehicle's own word on what it does now
+        while time.monotonic() - start < hold_timeout:
+            snap = self.vehicle_box.snapshot()
+            if snap.mode_received > start and (
+                quirks.is_holding(snap.mode) or snap.mode in quirks.landing_modes or not snap.in_air
+            ):
+                self._event("info", f"{why}: vehicle {snap.mode.lower() or 'state unknown'} "
+                                    f"{time.monotonic() - start:.1f} s after the request")  # fmt: skip
+                return
+            if not self.link_status.connected and not snap.in_air:
+                return
+            await asyncio.sleep(0.05)
+        snap = self.vehicle_box.snapshot()
+        if snap.in_air:
+            self._event(
+                "error",
+                f"{why}: the vehicle did not report holding within {hold_timeout:g} s (mode {snap.mode or 'unknown'}"
+                f"{', link down: its offboard-loss failsafe holds' if not self.link_status.connected else ''})",
+            )
 
     def _event(self, level: str, text: str) -> None:
         now = time.monotonic()
@@ -277,43 +506,50 @@ class Service:
             self._yaw_setpoint = self.vehicle_box.snapshot().yaw
         return math.degrees(self._yaw_setpoint)
 
+    def _end_hand_control(self, why: str, *, need_hold_on_return: bool = False) -> None:
+        """Back to HOLD: the operator must re-engage; the servo re-centres first."""
+        if self.phase in (FlightPhase.PRIMING, FlightPhase.OFFBOARD):
+            self.phase = FlightPhase.HOLD
+        self.link_status.offboard = False
+        self._engage_requested.clear()
+        self._hold_after_link_return = self._hold_after_link_return or need_hold_on_return
+        if self.servo is not None:
+            self.servo.engagement.require_centre(why)
+
     # --------------------------------------------------------------- tasks
     async def _sender(self) -> None:
         """Velocity setpoints at the setpoint rate; zero when stalled, disengaged or faulted."""
         period = 1.0 / self.config.control.setpoint_rate_hz
         stall = self.config.safety.stall_s
         gain = self.config.vehicle.altitude_hold_gain
-        target_down = -self.map.altitude_m
         stalled = False
         next_time = time.monotonic()
         while True:
             now = time.monotonic()
             self.link_status.sender_alive = now
+            sending = self.phase in (FlightPhase.PRIMING, FlightPhase.OFFBOARD) and self.link_status.connected
             command = self.command_box.get()
             age = now - command.decided
             servo_ok = self.servo is not None and self.servo.alive
-            if age > stall or not servo_ok:
+            if sending and (age > stall or not servo_ok):
                 if not stalled:
                     self.report.stall_events += 1
                     self._event("error", f"servo command {age * 1e3:.0f} ms old: sending zero velocity")
                 stalled = True
-                north = east = yaw_rate = 0.0
-            else:
-                if stalled:
-                    self._event("info", "servo commands fresh again")
+            elif stalled and age <= stall and servo_ok:
+                self._event("info", "servo commands fresh again")
                 stalled = False
-                north, east, yaw_rate = command.north, command.east, command.yaw_rate
-            sending = self.phase in (FlightPhase.PRIMING, FlightPhase.OFFBOARD) and self.link_status.connected
             if sending:
+                north = east = yaw_rate = 0.0
+                if not stalled and self.phase is FlightPhase.OFFBOARD:
+                    north, east, yaw_rate = command.north, command.east, command.yaw_rate
                 telemetry = self.vehicle_box.snapshot()
                 if not math.isfinite(self._yaw_setpoint):
                     self._yaw_setpoint = telemetry.yaw
-                if self.phase is FlightPhase.PRIMING:
-                    north = east = yaw_rate = 0.0
                 self._yaw_setpoint += yaw_rate * period
                 down = 0.0
                 if math.isfinite(telemetry.position[2]):
-                    down = float(np.clip(gain * (target_down - telemetry.position[2]), -0.5, 0.5))
+                    down = float(np.clip(gain * (self._target_down - telemetry.position[2]), -0.5, 0.5))
                 try:
                     await self.link.send_velocity(north, east, down, math.degrees(self._yaw_setpoint))
                     self.link_status.setpoints_sent += 1
@@ -334,29 +570,76 @@ class Service:
 
     async def _link_monitor(self) -> None:
         timeout = self.config.safety.link_timeout_s
-        ever = False
         while True:
             now = time.monotonic()
             fresh = now - self.vehicle_box.last_message <= timeout
             if fresh != self.link_status.connected:
                 self.link_status.connected = fresh
-                if fresh and not ever:
-                    ever = True
+                if fresh and not self.link_status.ever_connected:
                     self.link_status.ever_connected = True
                     self._link_up.set()
                     self._event("info", "telemetry flowing")
                 elif not fresh:
                     self._link_up.clear()
-                    self._event("error", "link lost: motion commands stopped")
-                    if self.phase in (FlightPhase.PRIMING, FlightPhase.OFFBOARD):
-                        self.phase = FlightPhase.HOLD
-                        self.link_status.offboard = False
-                        self._engage_needed_after_loss = True
-                        self._engage_requested.clear()
+                    flying = self._commanding
+                    self._event("error", "link lost: setpoint re-send stopped" if flying else "link lost")
+                    if flying:
+                        # MAVSDK's re-send stops at once; the Hold it then commands gets
+                        # through if the uplink still works, else the autopilot's
+                        # offboard-loss failsafe (set to Hold at start) takes over
+                        threading.Thread(target=self.link.stop_setpoints_now, name="stop-setpoints", daemon=True).start()
+                        self._commanding = False
+                        self._end_hand_control("link lost", need_hold_on_return=True)
                 else:
                     self._link_up.set()
-                    self._event("info", "link back; re-engage to fly (offboard is not re-entered on its own)")
+                    await self._after_link_return()
+            if math.isfinite(self._watchdog_trip):
+                self._watchdog_trip = math.nan
+                self._event("error", "event loop was stuck while flying: the watchdog stopped the setpoints")
+                self._commanding = False
+                self._end_hand_control("event loop stalled", need_hold_on_return=True)
             await asyncio.sleep(0.05)
+
+    async def _after_link_return(self) -> None:
+        """The link is back after a loss in flight: make sure the vehicle holds (PX4 keeps
+        OFFBOARD as the intended mode and would re-enter it on the first setpoint)."""
+        if not self._hold_after_link_return or self.quirks is None:
+            self._event("info", "link back")
+            return
+        self._hold_after_link_return = False
+        hold = self.quirks.hold_mode
+        try:
+            result = await self.link.set_mode(hold)
+            snap = self.vehicle_box.snapshot()
+            self._event("info", f"link back: commanded {hold} (MAV_RESULT {result}); vehicle reports "
+                                f"{snap.mode or 'unknown'}; re-engage to fly")  # fmt: skip
+        except LinkError as exc:
+            self._hold_after_link_return = True
+            self._event("warning", f"link back, but commanding {hold} failed ({exc}); will retry")
+
+    async def _mode_monitor(self) -> None:
+        """The vehicle leaving offboard by itself ends hand control."""
+        while True:
+            await asyncio.sleep(0.05)
+            quirks = self.quirks
+            if quirks is None or self.phase is not FlightPhase.OFFBOARD or not self.link_status.connected:
+                continue
+            snap = self.vehicle_box.snapshot()
+            if snap.mode_received <= self._offboard_since or quirks.is_offboard(snap.mode):
+                continue
+            mode = snap.mode or "unknown"
+            if quirks.is_holding(mode):
+                self._event("error", f"the vehicle left offboard for {mode} (offboard-loss failsafe?): hand control ends")
+                with contextlib.suppress(LinkError):
+                    await self.link.stop_offboard()  # stops the re-send; it holds already
+            else:
+                self._event(
+                    "error",
+                    f"the vehicle left offboard for {mode} (autopilot failsafe or pilot take-over): hand control ends;"
+                    " not overriding the autopilot",
+                )
+            self._commanding = False
+            self._end_hand_control(f"vehicle in {mode}")
 
     async def _servo_monitor(self) -> None:
         """Forward servo events to the log; end the run if the servo thread died."""
@@ -368,7 +651,7 @@ class Service:
                 continue
             events = list(servo.events)
             for t, level, text in events[seen:]:
-                log.log(logging.ERROR if level == "error" else logging.INFO, text)
+                log.log({"error": logging.ERROR, "warning": logging.WARNING}.get(level, logging.INFO), text)
                 if self.telemetry is not None:
                     with contextlib.suppress(Exception):
                         self.telemetry.event(t, level, text)
@@ -378,21 +661,267 @@ class Service:
             await asyncio.sleep(0.05)
 
     async def _lander(self) -> None:
-        """On request: zero velocity, offboard -> hold, land (the autopilot disarms on touchdown)."""
+        """On request: brake, leave offboard (hold), land (the autopilot disarms on touchdown)."""
         while True:
             await self._land_requested.wait()
             self._land_requested.clear()
             self._event("info", "landing on request")
-            if self.link_status.offboard:
-                self.phase = FlightPhase.HOLD
-                for _ in range(5):
-                    await self.link.send_velocity(0.0, 0.0, 0.0, self._yaw_deg())
-                    await asyncio.sleep(0.02)
-                await self.link.stop_offboard()
+            previous = self.phase
+            self.phase = FlightPhase.LANDING
+            if self._commanding:
+                await self._brake()
+                with contextlib.suppress(LinkError):
+                    await self.link.stop_offboard()
+                self._commanding = False
                 self.link_status.offboard = False
-            await self.link.land()
+            del previous
+            try:
+                await self.link.land()
+            except LinkError as exc:
+                self._event("error", f"land: {exc}")
             self.phase = FlightPhase.IDLE
             self._event("info", "landing: engage again to take off")
+
+    # -------------------------------------------------------------- flight
+    @property
+    def flying(self) -> bool:
+        """True while offboard is active and the operator's commands flow."""
+        return self.phase is FlightPhase.OFFBOARD and self.servo is not None and self.servo.engagement.engaged
+
+    async def _flight(self) -> None:
+        """Engage -> prepare -> take off (or resume) -> prime -> offboard; again after a hold."""
+        while True:
+            await self._engage_requested.wait()
+            self._engage_requested.clear()
+            if self.phase in (FlightPhase.OFFBOARD, FlightPhase.PRIMING, FlightPhase.LANDING):
+                continue
+            try:
+                await self._engage()
+            except EngageRefusedError as exc:
+                self.report.refusals.append(str(exc))
+                self._event("error", f"refusing to fly: {exc}")
+                await self._leave_holding(self.phase, "refused")
+                self.phase = FlightPhase.HOLD if self.vehicle_box.snapshot().in_air else FlightPhase.IDLE
+                self.notifier.status(f"refused: {exc}")
+
+    async def _engage(self) -> None:
+        quirks = self.quirks
+        assert quirks is not None
+        self.phase = FlightPhase.PREPARING
+        vcfg = self.config.vehicle
+        if not self.link_status.connected:
+            try:
+                await asyncio.wait_for(self._link_up.wait(), vcfg.connect_timeout_s)
+            except TimeoutError:
+                raise EngageRefusedError(f"no telemetry from the vehicle for {vcfg.connect_timeout_s:g} s") from None
+        await self._wait_ready()
+        snap = self.vehicle_box.snapshot()
+        airborne = snap.in_air
+        placement = await self._place_map(airborne)
+        self.placement_box.set(placement)
+        self._event("info", placement.describe())
+        self._check_fit("engaging")
+        home = snap.home
+        home_down = home[5] if home is not None and math.isfinite(home[5]) else 0.0
+        self._target_down = home_down - self.map.altitude_m
+        if airborne:
+            self._event("info", f"vehicle already airborne ({-snap.position[2]:.2f} m up, {snap.mode}): "
+                                "resuming at the interlock, no take-off")  # fmt: skip
+        else:
+            self.phase = FlightPhase.TAKING_OFF
+            self.notifier.status("taking off")
+            try:
+                await self._takeoff()
+            except LinkError as exc:
+                raise EngageRefusedError(f"take-off: {exc}") from None
+        self._yaw_setpoint = self.vehicle_box.snapshot().yaw
+        self.phase = FlightPhase.PRIMING
+        self._commanding = True  # setpoints flow from here (zero while priming)
+        await asyncio.sleep(_PRIME_S)
+        if not self.link_status.connected:
+            raise EngageRefusedError("link lost while priming setpoints")
+        self._check_fit("entering offboard")
+        await self._wait_for_centred_stylus()
+        if self.servo is not None:
+            self.servo.engagement.require_centre("entering offboard")
+        await self._start_offboard()
+        self.link_status.offboard = True
+        self.phase = FlightPhase.OFFBOARD
+        self._event("info", "offboard: the operator flies (centre the stylus to engage)")
+        self.notifier.status("offboard: flying by hand")
+
+    async def _wait_ready(self) -> None:
+        """Health (local position, home), every required stream, and the estimator settled
+        (and fitting the lane) for ``estimator_settle_s``, within ``ready_timeout_s``."""
+        quirks = self.quirks
+        assert quirks is not None
+        vcfg = self.config.vehicle
+        settle = vcfg.estimator_settle_s if vcfg.estimator_settle_s is not None else quirks.settle_s
+        start = time.monotonic()
+        deadline = start + vcfg.ready_timeout_s
+        ok_since = math.inf
+        last_reason = ""
+        last_said = -math.inf
+        self.notifier.status("waiting for the vehicle to be ready")
+        while True:
+            now = time.monotonic()
+            reason = self._not_ready_reason(now)
+            if reason is None:
+                if not math.isfinite(ok_since):
+                    ok_since = now
+                    if settle > 0:
+                        self._event("info", f"vehicle healthy: letting the estimator settle for {settle:g} s")
+                if now - ok_since >= settle:
+                    self._event("info", f"vehicle ready after {now - start:.1f} s")
+                    return
+            else:
+                ok_since = math.inf
+                kind = reason.split(":", 1)[0]
+                if kind != last_reason or now - last_said > 10.0:
+                    self._event("info", f"waiting for the vehicle: {reason}")
+                    last_reason, last_said = kind, now
+            if now > deadline:
+                raise EngageRefusedError(
+                    f"vehicle not ready within vehicle.ready_timeout_s = {vcfg.ready_timeout_s:g} s: "
+                    f"{reason or 'estimator still settling'}"
+                )
+            await asyncio.sleep(0.1)
+
+    def _not_ready_reason(self, now: float) -> str | None:
+        quirks = self.quirks
+        assert quirks is not None
+        health = self.link.health()
+        if not health.local_position_ok:
+            return "no local position estimate yet"
+        if self.config.placement.mode is PlacementMode.GEODETIC and self.vehicle_box.snapshot().home is None:
+            return "no HOME_POSITION yet (geodetic placement needs the vehicle's home)"
+        missing = [
+            f"{s.name} ({s.why})" for s in quirks.streams
+            if s.required and now - self.vehicle_box.seen.get(s.name, -math.inf) > _STREAM_GRACE_S
+        ]  # fmt: skip
+        if missing:
+            return "no " + ", no ".join(missing) + f" within {_STREAM_GRACE_S:g} s of asking"
+        _margin, problem = margin_for(self.vehicle_box.snapshot().accuracy, now, self.estimator, self.config.params.cbf.p)
+        return problem
+
+    def _estimator_margin_now(self, now: float) -> float:
+        margin, _problem = margin_for(self.vehicle_box.snapshot().accuracy, now, self.estimator, self.config.params.cbf.p)
+        return margin
+
+    def _check_fit(self, when: str) -> None:
+        """Refuse when the vehicle disc (with the static and the estimator margins) does not
+        fit where the vehicle is: naming the obstacle and the distance."""
+        placed = self.vehicle_in_map()
+        if placed is None:
+            raise EngageRefusedError(f"{when}: no vehicle position in the map yet")
+        (mn, me), _yaw = placed
+        radius = self.config.params.vehicle_radius_m or self.map.vehicle_radius_m
+        static = self.config.params.cbf.margin_m
+        est = self._estimator_margin_now(time.monotonic())
+        est = est if math.isfinite(est) else 0.0
+        fit = check_fit(self.map, mn, me, radius)
+        if not fit.ok:
+            raise EngageRefusedError(f"{when}: {fit.message()} (map {self.map.name})")
+        grown = check_fit(self.map, mn, me, radius, static + est)
+        if not grown.ok:
+            why = (
+                f"with the estimator's margin ({est:.2f} m) and margin_m ({static:.2f} m) "
+                f"the vehicle disc overlaps {grown.obstacle} by {-grown.clearance:.2f} m"
+            )
+            raise EngageRefusedError(f"{when}: {why} (at map N {mn:.2f} E {me:.2f} m): no room in this lane")
+
+    async def _place_map(self, airborne: bool) -> MapPlacement:
+        pcfg = self.config.placement
+        snap = self.vehicle_box.snapshot()
+        if pcfg.mode is PlacementMode.LOCAL:
+            return MapPlacement.fixed(pcfg.north_m, pcfg.east_m, pcfg.yaw_deg)
+        if pcfg.mode is PlacementMode.GEODETIC:
+            if snap.home is None:
+                raise EngageRefusedError("geodetic placement: the vehicle has reported no home position")
+            lat, lon, _alt, hn, he, _hd = snap.home
+            assert pcfg.latitude_deg is not None and pcfg.longitude_deg is not None
+            return MapPlacement.from_geodetic(
+                pcfg.latitude_deg, pcfg.longitude_deg, pcfg.yaw_deg,
+                home_latitude_deg=lat, home_longitude_deg=lon, home_north=hn, home_east=he,
+            )  # fmt: skip
+        if airborne:
+            saved = self._load_placement(snap.home)
+            if saved is None:
+                raise EngageRefusedError(
+                    "the vehicle is airborne, and the map placement made at engagement was not saved for this "
+                    f"flight ({pcfg.state_file}): land and engage again, or configure placement.mode = local"
+                )
+            return saved
+        placement = MapPlacement.at_start_pose(
+            self.map, float(snap.position[0]), float(snap.position[1]), snap.yaw, align_heading=pcfg.align_heading
+        )
+        self._save_placement(placement, snap.home)
+        return placement
+
+    def _save_placement(self, placement: MapPlacement, home: tuple[float, ...] | None) -> None:
+        path = Path(self.config.placement.state_file)
+        record = {"origin_north": placement.origin_north, "origin_east": placement.origin_east,
+                  "yaw": placement.yaw, "map": self.map.name, "saved": time.time(),
+                  "home": list(home[:2]) if home is not None else None}  # fmt: skip
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(json.dumps(record), encoding="utf-8")
+        except OSError as exc:
+            self._event("warning", f"cannot save the map placement to {path} ({exc.strerror}): a restart in flight "
+                                   "will not be able to resume")  # fmt: skip
+
+    def _load_placement(self, home: tuple[float, ...] | None) -> MapPlacement | None:
+        path = Path(self.config.placement.state_file)
+        try:
+            record = json.loads(path.read_text(encoding="utf-8"))
+            placement = MapPlacement(float(record["origin_north"]), float(record["origin_east"]),
+                                     float(record["yaw"]), "start pose saved at engagement")  # fmt: skip
+            age = time.time() - float(record["saved"])
+            same_map = record.get("map") == self.map.name
+            saved_home = record.get("home")
+        except (OSError, ValueError, KeyError, TypeError):
+            return None
+        if not same_map or not 0.0 <= age <= _RESUME_MAX_AGE_S:
+            return None
+        if home is not None and saved_home is not None:
+            dn = math.radians(home[0] - saved_home[0]) * 6_371_000.0
+            de = math.radians(home[1] - saved_home[1]) * 6_371_000.0 * math.cos(math.radians(home[0]))
+            if math.hypot(dn, de) > 1.0:
+                return None  # another flight (the vehicle rebooted somewhere else)
+        return placement
+
+    async def _takeoff(self) -> None:
+        """Arm and take off; done when the *local* height (not the home-relative altitude,
+        which PX4 corrects in flight) is reached and the vehicle says it is in the air."""
+        altitude = self.map.altitude_m
+        for attempt in range(1, _ARM_ATTEMPTS + 1):  # pre-arm checks flicker for a while after boot
+            asked = time.monotonic()
+            try:
+                await self.link.arm()
+                break
+            except LinkError as exc:
+                texts = "; ".join(t.strip() for _, _, t in self.vehicle_box.texts_since(asked - 1.0))
+                if attempt == _ARM_ATTEMPTS:
+                    raise LinkError(f"{exc} ({texts or 'the autopilot gave no reason'})") from None
+                await asyncio.sleep(1.0)
+        await self.link.takeoff(altitude)
+        start = time.monotonic()
+        while True:
+            await asyncio.sleep(0.05)
+            now = time.monotonic()
+            snap = self.vehicle_box.snapshot()
+            for name in ("LOCAL_POSITION_NED", "EXTENDED_SYS_STATE"):
+                seen = self.vehicle_box.seen.get(name, -math.inf)
+                if now - seen > 2.0 and now - start > 2.0:
+                    raise LinkError(f"climbing to {altitude:g} m: no {name} for {now - seen:.1f} s "
+                                    "(requested at start; the autopilot stopped sending it)")  # fmt: skip
+            height = self._target_down + altitude - snap.position[2]  # m above home
+            if height >= 0.9 * altitude and snap.landed_state in (2, 0) and snap.in_air:
+                self._event("info", f"took off to {height:.2f} m above home")
+                return
+            if now - start > _TAKEOFF_TIMEOUT_S:
+                raise LinkError(f"climbing to {altitude:g} m: at {height:.2f} m after {_TAKEOFF_TIMEOUT_S:g} s "
+                                f"(mode {snap.mode}, landed state {snap.landed_state})")  # fmt: skip
 
     async def _wait_for_centred_stylus(self) -> None:
         """Offboard starts only with the stylus in the dead-zone (the engagement interlock);
@@ -408,42 +937,30 @@ class Service:
                 last_warning = now
             await asyncio.sleep(0.02)
 
-    @property
-    def flying(self) -> bool:
-        """True while offboard is active and the operator's commands flow."""
-        return self.phase is FlightPhase.OFFBOARD and self.servo is not None and self.servo.engagement.engaged
-
-    async def _flight(self) -> None:
-        """Engage -> health -> arm/take-off -> prime -> offboard; again after a hold."""
-        timeout = self.config.vehicle.connect_timeout_s
-        while True:
-            await self._engage_requested.wait()
-            self._engage_requested.clear()
-            if not self.link_status.connected:
-                try:
-                    await asyncio.wait_for(self._link_up.wait(), timeout)
-                except TimeoutError:
-                    self._event("warning", "engage ignored: no link")
-                    continue
-            telemetry = self.vehicle_box.snapshot()
-            if not telemetry.in_air:
-                self.phase = FlightPhase.TAKING_OFF
-                self.notifier.status("taking off")
-                await self.link.wait_ready(timeout)
-                await self.link.arm_and_takeoff(self.map.altitude_m, timeout)
-                self._event("info", f"took off to {self.map.altitude_m:g} m")
-            self._yaw_setpoint = self.vehicle_box.snapshot().yaw
-            self.phase = FlightPhase.PRIMING
-            await asyncio.sleep(_PRIME_S)
-            if not self.link_status.connected:
-                self.phase = FlightPhase.HOLD
-                continue
-            await self._wait_for_centred_stylus()
-            if self.servo is not None:
-                self.servo.engagement.require_centre("entering offboard")
+    async def _start_offboard(self) -> None:
+        """Start offboard and confirm it from the vehicle: PX4's first ACK (what MAVSDK
+        returns on) comes from its MAVLink module, the commander's verdict after it."""
+        quirks = self.quirks
+        assert quirks is not None
+        start = time.monotonic()
+        try:
             await self.link.start_offboard()
-            self.link_status.offboard = True
-            self.phase = FlightPhase.OFFBOARD
-            self._engage_needed_after_loss = False
-            self._event("info", "offboard: the operator flies (centre the stylus to engage)")
-            self.notifier.status("offboard: flying by hand")
+        except LinkError as exc:
+            raise EngageRefusedError(f"starting offboard: {exc}") from None
+        deadline = start + self.config.safety.hold_timeout_s
+        while time.monotonic() < deadline:
+            refused = [a for a in self.link.acks_since(start, 176) if a.result not in (0, 5)]
+            snap = self.vehicle_box.snapshot()
+            if snap.mode_received > start and quirks.is_offboard(snap.mode) and not refused:
+                self._offboard_since = time.monotonic()
+                return
+            if refused:
+                break
+            await asyncio.sleep(0.02)
+        snap = self.vehicle_box.snapshot()
+        texts = "; ".join(t for _, _, t in self.vehicle_box.texts_since(start - 0.2)) or "no STATUSTEXT"
+        acks = ", ".join(f"MAV_RESULT {a.result}" for a in self.link.acks_since(start, 176)) or "no ACK seen"
+        raise EngageRefusedError(
+            f"{quirks.display_name} did not enter {quirks.offboard_mode}: it reports {snap.mode or 'nothing'} "
+            f"(DO_SET_MODE acks: {acks}; {texts})"
+        )

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from companion.controller import CommandMode
+from companion.errors import ConfigError
 from companion.feedback import Condition
 
 
@@ -36,6 +37,25 @@ def register(subparsers: Any) -> None:
     demo.add_argument(
         "--flight-log", type=Path, default=Path("haptic-cbf-demo/flight.csv"),
         help="the 20 Hz flight log (CSV) (default haptic-cbf-demo/flight.csv)",
+    )  # fmt: skip
+    demo.add_argument(
+        "--vehicle", metavar="URL",
+        help="fly an external autopilot (a PX4 or ArduCopter SITL) at this MAVSDK URL instead of the emulator, "
+        "e.g. udpin://0.0.0.0:14540 (PX4 SITL) or udpin://127.0.0.1:14740 (the ArduCopter recipe)",
+    )  # fmt: skip
+    demo.add_argument(
+        "--truth", metavar="SOURCE",
+        help="with --vehicle: the simulator's ground truth, px4-sih[=URL] (HIL_STATE_QUATERNION on udp 19410) "
+        "or ardupilot-sitl[=URL] (SIM_STATE on the SITL's other MAVLink port, udpin:127.0.0.1:14750)",
+    )  # fmt: skip
+    demo.add_argument(
+        "--vision-bridge", action="store_true",
+        help="with --truth px4-sih: also send that truth plus noise to PX4 as external-vision ODOMETRY "
+        "(start PX4 with the parameters of haptic-cbf sitl-vision --print-params)",
+    )  # fmt: skip
+    demo.add_argument(
+        "--autopilot", choices=["px4", "ardupilot"], default="px4",
+        help="the built-in emulator's flavour (default px4)",
     )  # fmt: skip
     demo.add_argument("--timeout", type=float, default=240.0, help="give up after this many seconds")
     demo.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
@@ -108,8 +128,32 @@ def _demo(args: argparse.Namespace) -> int:
     telemetry = _telemetry(config.telemetry, rerun, args.flight_log)
     control = config.control
     print(f"haptic-cbf demo: {config.map}, condition {control.condition.value}, mode {control.mode.value}")
-    print("starting the emulator, the simulated Touch and pilot, and the service on 127.0.0.1 ...", flush=True)
-    result = asyncio.run(run_demo(config, timeout_s=args.timeout, telemetry=telemetry))
+    truth = None
+    vision = None
+    emulator_config = None
+    if args.vehicle:
+        from sim.sitl import parse_truth
+
+        truth = parse_truth(args.truth) if args.truth else None
+        if args.vision_bridge:
+            from sim.sitl import VisionBridge
+
+            if truth is None or truth.kind != "px4-sih":
+                raise ConfigError("--vision-bridge needs --truth px4-sih (the bridge sends the SIH truth)")
+            vision = VisionBridge()
+        print(f"flying the autopilot at {args.vehicle} with a simulated Touch and pilot ...", flush=True)
+    else:
+        from sim import EmulatorConfig
+
+        emulator_config = EmulatorConfig(fixed_altitude=True, autopilot=args.autopilot)
+        print(f"starting the {args.autopilot} emulator, the simulated Touch and pilot, and the service on 127.0.0.1 ...",
+              flush=True)  # fmt: skip
+    result = asyncio.run(
+        run_demo(
+            config, timeout_s=args.timeout, telemetry=telemetry, vehicle_url=args.vehicle, truth=truth,
+            vision=vision, emulator_config=emulator_config,
+        )
+    )  # fmt: skip
     print(result.summary())
     if telemetry is not None:
         stats = telemetry.stats
@@ -119,5 +163,5 @@ def _demo(args: argparse.Namespace) -> int:
             where.append(str(hub.config.save))
         wrote = ", ".join(where) or "-"
         print(f"telemetry           {stats.published} records, {stats.dropped} dropped; wrote {wrote}")
-    ok = len(result.targets_reached) == result.targets_total and not result.crashed
+    ok = len(result.targets_reached) == result.targets_total and not result.crashed and not result.touched
     return 0 if ok and result.report.exit_code == 0 else 1

@@ -19,10 +19,36 @@ Tables::
                                      # (true for a real Touch; the sim backend has its own)
 
     [vehicle]
-    url = "udpout://127.0.0.1:14540" # MAVSDK connection URL (udp/tcp/serial)
-    connect_timeout_s = 30.0
-    telemetry_rate_hz = 100.0        # position/velocity/attitude rate asked for (>= 50)
+    url = "udpin://0.0.0.0:14540"    # MAVSDK connection URL (PX4 SITL sends its offboard link here)
+    connect_timeout_s = 30.0         # waiting for the autopilot's first heartbeat
+    ready_timeout_s = 120.0          # waiting for health, the estimator and every stream
+                                     # (ArduCopter needs ~41 s from boot)
+    estimator_settle_s = 15.0        # optional: health and accuracy steady this long before arming
+                                     # (default per autopilot: PX4 15 s, ArduPilot 2 s)
+    command_timeout_s = 5.0          # every command: arm, take-off, modes, parameters
+    telemetry_rate_hz = 50.0         # LOCAL_POSITION_NED / ATTITUDE rate asked for (>= 20)
     altitude_hold_gain = 1.0         # 1/s, vertical speed per metre of altitude error
+    set_failsafe_params = true       # make the offboard-loss failsafe hold (else refuse if it does not)
+    offboard_loss_timeout_s = 0.5    # COM_OF_LOSS_T (PX4) / GUID_TIMEOUT (ArduPilot) set or required
+    velocity_tau_s = 0.5             # optional: the identified velocity loop (haptic-cbf identify);
+    velocity_delay_s = 0.2           #   default per autopilot (PX4 0.51 / 0.19 s, ArduPilot 0.46 / 0.32 s)
+
+    [placement]                      # where the map lies in the autopilot's local frame
+    mode = "start-pose"              # start-pose | local | geodetic
+    align_heading = true             # start-pose: turn the map to the vehicle's heading at engagement
+    north_m = 0.0                    # local: map origin in the local frame (m)
+    east_m = 0.0
+    latitude_deg = 47.397742         # geodetic: map origin (deg), placed through the vehicle's home
+    longitude_deg = 8.545594
+    yaw_deg = 0.0                    # local / geodetic: the map's x axis from north (deg)
+    state_file = "/var/lib/haptic-cbf/placement.json"   # start-pose kept for a restart in flight
+
+    [estimator]                      # CBF margin from the estimator's reported accuracy
+    k_sigma = 2.0                    # margin = k (sigma_p + 2 sigma_v / p)
+    max_margin_m = 0.5               # refuse to engage (and slow down in flight) above this
+    position_sigma_m = 0.05          # optional: assumed when the autopilot reports none (ArduPilot)
+    velocity_sigma_mps = 0.05
+    stale_s = 3.0                    # a report older than this counts as not reported
 
     [safety]
     device_stale_s = 0.02            # no fresh stylus sample for this long: fault
@@ -30,6 +56,10 @@ Tables::
     link_timeout_s = 0.5             # no telemetry for this long: link lost
     stall_s = 0.1                    # servo command older than this: zero-velocity setpoint
     workspace_margin_m = 0.005       # stylus beyond the device workspace by this: fault
+    loop_stall_s = 0.3               # event loop stuck this long in flight: a watchdog thread stops
+                                     # the setpoint re-send (MAVSDK would re-send the last one)
+    hang_exit_s = 5.0                # event loop stuck this long: dump stacks, exit (0: off)
+    hold_timeout_s = 2.0             # every way out: the vehicle reports holding within this
 
     [device]                         # passed to drivers.open_device (backend + its options)
     backend = "sim"
@@ -41,6 +71,7 @@ Tables::
 
 from __future__ import annotations
 
+import enum
 import math
 import os
 import tomllib
@@ -58,6 +89,9 @@ __all__ = [
     "DEFAULT_CONFIG_PATH",
     "ENV_VAR",
     "ControlConfig",
+    "EstimatorConfig",
+    "PlacementConfig",
+    "PlacementMode",
     "SafetyConfig",
     "ServiceConfig",
     "VehicleConfig",
@@ -94,22 +128,112 @@ class ControlConfig:
         _number("control.setpoint_rate_hz", self.setpoint_rate_hz, minimum=20.0)
 
 
+def _optional(where: str, value: Any, **kw: Any) -> float | None:
+    return None if value is None else _number(where, value, **kw)
+
+
 @dataclass(frozen=True)
 class VehicleConfig:
-    """The link to the flight controller."""
+    """The link to the flight controller and what the service asks of it."""
 
-    url: str = "udpout://127.0.0.1:14540"
+    url: str = "udpin://0.0.0.0:14540"
     connect_timeout_s: float = 30.0
-    telemetry_rate_hz: float = 100.0
+    ready_timeout_s: float = 120.0
+    estimator_settle_s: float | None = None
+    command_timeout_s: float = 5.0
+    telemetry_rate_hz: float = 50.0
     altitude_hold_gain: float = 1.0
+    set_failsafe_params: bool = True
+    offboard_loss_timeout_s: float = 0.5
+    velocity_tau_s: float | None = None
+    velocity_delay_s: float | None = None
 
     def __post_init__(self) -> None:
+        if not isinstance(self.url, str):
+            raise ConfigError(f"vehicle.url: must be a string, got {self.url!r}")
         scheme = self.url.split("://", 1)[0] if "://" in self.url else ""
         if scheme not in ("udp", "udpin", "udpout", "tcp", "tcpin", "tcpout", "serial", "serialin"):
             raise ConfigError(f"vehicle.url: unsupported connection URL {self.url!r} (udp/tcp/serial)")
         _number("vehicle.connect_timeout_s", self.connect_timeout_s)
-        _number("vehicle.telemetry_rate_hz", self.telemetry_rate_hz, minimum=50.0)
+        _number("vehicle.ready_timeout_s", self.ready_timeout_s)
+        _optional("vehicle.estimator_settle_s", self.estimator_settle_s, positive=False, minimum=0.0)
+        _number("vehicle.command_timeout_s", self.command_timeout_s, minimum=0.5)
+        _number("vehicle.telemetry_rate_hz", self.telemetry_rate_hz, minimum=20.0)
         _number("vehicle.altitude_hold_gain", self.altitude_hold_gain)
+        if not isinstance(self.set_failsafe_params, bool):
+            raise ConfigError(f"vehicle.set_failsafe_params: must be true or false, got {self.set_failsafe_params!r}")
+        loss = _number("vehicle.offboard_loss_timeout_s", self.offboard_loss_timeout_s)
+        if not 0.1 <= loss <= 1.0:
+            raise ConfigError(f"vehicle.offboard_loss_timeout_s: must be in [0.1, 1.0] s, got {loss!r}")
+        tau = _optional("vehicle.velocity_tau_s", self.velocity_tau_s)
+        if tau is not None and not 0.05 <= tau <= 5.0:
+            raise ConfigError(f"vehicle.velocity_tau_s: must be in [0.05, 5] s, got {tau!r}")
+        delay = _optional("vehicle.velocity_delay_s", self.velocity_delay_s, positive=False, minimum=0.0)
+        if delay is not None and delay > 1.0:
+            raise ConfigError(f"vehicle.velocity_delay_s: must be in [0, 1] s, got {delay!r}")
+
+
+class PlacementMode(enum.Enum):
+    """How the map is placed in the autopilot's local frame (see :mod:`companion.placement`)."""
+
+    START_POSE = "start-pose"  #: the map's [start] is where the vehicle is at engagement
+    LOCAL = "local"  #: a surveyed origin in the local frame
+    GEODETIC = "geodetic"  #: a surveyed origin in latitude / longitude, via the vehicle's home
+
+
+@dataclass(frozen=True)
+class PlacementConfig:
+    """Where the map lies in the vehicle's local frame (m, deg)."""
+
+    mode: PlacementMode = PlacementMode.START_POSE
+    align_heading: bool = True
+    north_m: float = 0.0
+    east_m: float = 0.0
+    latitude_deg: float | None = None
+    longitude_deg: float | None = None
+    yaw_deg: float = 0.0
+    state_file: str = "/var/lib/haptic-cbf/placement.json"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.mode, PlacementMode):
+            try:
+                object.__setattr__(self, "mode", PlacementMode(str(self.mode)))
+            except ValueError:
+                raise ConfigError(
+                    f"placement.mode: must be start-pose, local or geodetic, got {self.mode!r}"
+                ) from None
+        if not isinstance(self.align_heading, bool):
+            raise ConfigError(f"placement.align_heading: must be true or false, got {self.align_heading!r}")
+        for name in ("north_m", "east_m", "yaw_deg"):
+            _number(f"placement.{name}", getattr(self, name), positive=False)
+        lat = _optional("placement.latitude_deg", self.latitude_deg, positive=False)
+        lon = _optional("placement.longitude_deg", self.longitude_deg, positive=False)
+        if lat is not None and not -90.0 < lat < 90.0:
+            raise ConfigError(f"placement.latitude_deg: must be in (-90, 90), got {lat!r}")
+        if lon is not None and not -180.0 <= lon <= 180.0:
+            raise ConfigError(f"placement.longitude_deg: must be in [-180, 180], got {lon!r}")
+        if self.mode is PlacementMode.GEODETIC and (lat is None or lon is None):
+            raise ConfigError("placement: mode geodetic needs latitude_deg and longitude_deg")
+        if not isinstance(self.state_file, str) or not self.state_file:
+            raise ConfigError(f"placement.state_file: must be a path, got {self.state_file!r}")
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """CBF margin from the estimator's reported accuracy (m, m/s, s)."""
+
+    k_sigma: float = 2.0
+    max_margin_m: float = 0.5
+    position_sigma_m: float | None = None
+    velocity_sigma_mps: float | None = None
+    stale_s: float = 3.0
+
+    def __post_init__(self) -> None:
+        _number("estimator.k_sigma", self.k_sigma)
+        _number("estimator.max_margin_m", self.max_margin_m)
+        _optional("estimator.position_sigma_m", self.position_sigma_m, positive=False, minimum=0.0)
+        _optional("estimator.velocity_sigma_mps", self.velocity_sigma_mps, positive=False, minimum=0.0)
+        _number("estimator.stale_s", self.stale_s)
 
 
 @dataclass(frozen=True)
@@ -121,14 +245,22 @@ class SafetyConfig:
     link_timeout_s: float = 0.5
     stall_s: float = 0.1
     workspace_margin_m: float = 0.005
+    loop_stall_s: float = 0.3
+    hang_exit_s: float = 5.0
+    hold_timeout_s: float = 2.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
-            _number(f"safety.{f.name}", getattr(self, f.name))
+            if f.name == "hang_exit_s":
+                _number("safety.hang_exit_s", self.hang_exit_s, positive=False, minimum=0.0)
+            else:
+                _number(f"safety.{f.name}", getattr(self, f.name))
         if self.stall_s > 0.25:
             raise ConfigError(
                 f"safety.stall_s: must be <= 0.25 s (a stalled loop must stop the vehicle), got {self.stall_s}"
             )
+        if self.hang_exit_s and self.hang_exit_s < 1.0:
+            raise ConfigError(f"safety.hang_exit_s: must be 0 (off) or >= 1 s, got {self.hang_exit_s}")
 
 
 @dataclass(frozen=True)
@@ -139,6 +271,8 @@ class ServiceConfig:
     control: ControlConfig = field(default_factory=ControlConfig)
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+    placement: PlacementConfig = field(default_factory=PlacementConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     device: dict[str, Any] = field(default_factory=lambda: {"backend": "sim"})
     params: CoreParams = field(default_factory=CoreParams)
     telemetry: dict[str, Any] = field(default_factory=dict)
@@ -154,7 +288,7 @@ class ServiceConfig:
 
     @classmethod
     def _from_mapping(cls, data: Mapping[str, Any], source: str) -> ServiceConfig:
-        allowed = {"map", "control", "vehicle", "safety", "device", "params", "telemetry"}
+        allowed = {"map", "control", "vehicle", "safety", "placement", "estimator", "device", "params", "telemetry"}
         for key in data:
             if key not in allowed:
                 raise ConfigError(f"{key}: unknown key (allowed: {', '.join(sorted(allowed))})")
@@ -163,7 +297,10 @@ class ServiceConfig:
             if not isinstance(data["map"], str):
                 raise ConfigError(f"map: must be a map name or path, got {data['map']!r}")
             kwargs["map"] = data["map"]
-        sections: dict[str, type[Any]] = {"control": ControlConfig, "vehicle": VehicleConfig, "safety": SafetyConfig}
+        sections: dict[str, type[Any]] = {
+            "control": ControlConfig, "vehicle": VehicleConfig, "safety": SafetyConfig,
+            "placement": PlacementConfig, "estimator": EstimatorConfig,
+        }  # fmt: skip
         for name, section_cls in sections.items():
             if name not in data:
                 continue
@@ -178,8 +315,6 @@ class ServiceConfig:
                 values[key] = value
             if name == "control":
                 values = _control_values(values)
-            if name == "vehicle" and "url" in values and not isinstance(values["url"], str):
-                raise ConfigError(f"vehicle.url: must be a string, got {values['url']!r}")
             kwargs[name] = section_cls(**values)
         if "device" in data:
             device = data["device"]

@@ -1,9 +1,14 @@
-"""``haptic-cbf demo``: emulator + simulated pilot + the service, on loopback.
+"""``haptic-cbf demo``: a simulated pilot flies the map's targets through the real service.
 
-Starts the built-in MAVLink emulator (a PX4-flavoured double integrator) on a free UDP
-port, a simulated Touch held by :class:`sim.waypoint_pilot.WaypointPilot`, and the real
-service (MAVSDK, 1 kHz servo thread, setpoint sender), flies the map's targets with the
-chosen condition and mode, and prints a summary.
+By default the vehicle is the built-in MAVLink emulator (PX4-flavoured, in this process,
+sending to the service on a free UDP port of 127.0.0.1, as PX4 SITL sends to 14540).
+With ``vehicle_url`` the service flies an external autopilot instead (a PX4 or ArduCopter
+SITL): contact is then judged from the vehicle's reported position in the map the service
+placed, and, with a ``truth`` source (:mod:`sim.sitl`), from the simulator's ground truth
+in the map placed at the vehicle's true boot pose.
+
+The pilot (:class:`sim.waypoint_pilot.WaypointPilot`) holds a simulated Touch and sees the
+vehicle where the service's map placement puts it, as a pilot sees a camera view.
 """
 
 from __future__ import annotations
@@ -13,17 +18,22 @@ import math
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from companion.maps import Map, load_map
+from companion.placement import MapPlacement
 from companion.service.app import Service, ServiceReport
-from companion.service.config import ServiceConfig, VehicleConfig
+from companion.service.config import PlacementConfig, ServiceConfig
 
 __all__ = ["DemoResult", "free_udp_port", "run_demo"]
+
+_DEFAULT_STATE_FILE = PlacementConfig().state_file
 
 
 def free_udp_port() -> int:
@@ -35,24 +45,42 @@ def free_udp_port() -> int:
 
 @dataclass
 class DemoResult:
-    """What a demo flight did, from the service's and the emulator's side."""
+    """What a demo flight did, from the service's, the vehicle's and (where known) the
+    simulator's side. Clearances are from the vehicle disc to the nearest wall (m,
+    negative: overlap)."""
 
     report: ServiceReport
     targets_reached: list[int] = field(default_factory=list)
     targets_total: int = 0
     crashed: bool = False
-    contact_time_s: float = 0.0
+    contact_time_s: float = 0.0  #: emulator: its own collision model; external: from the truth
     flight_time_s: float = 0.0
+    min_clearance_estimate: float = math.inf  #: the vehicle's reported position, in the service's map
+    min_clearance_truth: float = math.nan  #: the simulator's truth, in the map at the true boot pose
+    contact_time_estimate_s: float = 0.0
+    truth: str = ""  #: where the truth came from
     ground_truth: np.ndarray | None = None
+    estimate: np.ndarray | None = None  #: (N, 3) monotonic s, map north, map east (reported)
     emulator: Any = None
+
+    @property
+    def touched(self) -> bool:
+        """Did the disc touch a wall, in truth if known, else in the estimate?"""
+        if math.isfinite(self.min_clearance_truth):
+            return self.min_clearance_truth < 0.0 or self.crashed
+        return self.min_clearance_estimate < 0.0 or self.crashed or self.contact_time_s > 0.0
 
     def summary(self) -> str:
         servo = self.report.servo
         nan = math.nan
+        truth = (
+            f"{self.min_clearance_truth:.3f} m ({self.truth})" if math.isfinite(self.min_clearance_truth) else "-"
+        )
         lines = [
             f"targets reached     {len(self.targets_reached)}/{self.targets_total}",
             f"crash               {'yes' if self.crashed else 'no'}",
-            f"contact time        {self.contact_time_s:.2f} s",
+            f"contact time        {self.contact_time_s:.2f} s (truth), {self.contact_time_estimate_s:.2f} s (estimate)",
+            f"min clearance       {self.min_clearance_estimate:.3f} m (vehicle's estimate), truth {truth}",
             f"min barrier         {self.report.min_barrier:.3f}",
             f"flight time         {self.flight_time_s:.1f} s",
             f"servo loop          {servo.get('rate_hz', 0):.0f} Hz, period p50 {servo.get('period_p50_ms', nan):.3f}"
@@ -62,9 +90,15 @@ class DemoResult:
             f"sample -> setpoint  p50 {self.report.latency_p50_ms:.1f} ms, p99 {self.report.latency_p99_ms:.1f} ms",
             f"setpoints sent      {self.report.setpoints_sent}",
             f"faults              {self.report.faults or 'none'}",
+            f"refusals            {'; '.join(self.report.refusals) or 'none'}",
+            f"vehicle at the end  {self.report.final_mode or 'unknown'}",
             f"exit                {self.report.exit_code} ({self.report.reason})",
         ]
         return "\n".join(lines)
+
+
+def _clearances(m: Map, points: np.ndarray, radius: float) -> np.ndarray:
+    return np.array([m.clearance(p) - radius for p in points]) if len(points) else np.zeros(0)
 
 
 async def run_demo(
@@ -76,48 +110,71 @@ async def run_demo(
     telemetry: Any = None,
     until_done: bool = True,
     device_options: dict[str, Any] | None = None,
-    link_url: str | None = None,
-    emulator_port: int | None = None,
+    emulator_config: Any = None,
     emulator_process: bool = False,
+    vehicle_url: str | None = None,
+    truth: Any = None,
+    vision: Any = None,
 ) -> DemoResult:
     """Fly one demo flight; returns when the pilot has reached every target (or timeout).
 
-    ``emulator_process``: run the emulator as a separate ``haptic-cbf emulator`` process, as
-    a flight controller is on a real vehicle (crash and contact are then not reported)."""
+    ``emulator_config``: a :class:`sim.EmulatorConfig` for the built-in vehicle (its map is
+    replaced by the demo's); ``emulator_process``: run it as a separate ``haptic-cbf
+    emulator`` process, as a flight controller is on a real vehicle (crash and contact are
+    then not reported). ``vehicle_url``: fly this external autopilot instead (MAVSDK URL);
+    ``truth``: a :class:`sim.sitl.TruthSource` for its simulator's ground truth; ``vision``:
+    a :class:`sim.sitl.VisionBridge` fed from that truth (PX4 SIH flown on external vision)."""
     from drivers import create_device
-    from sim import Emulator, EmulatorConfig
     from sim.waypoint_pilot import PilotView, WaypointPilot
 
     cfg = config or ServiceConfig()
     m = map or load_map(cfg.map)
-    port = emulator_port or free_udp_port()
-    url = link_url or f"udpout://127.0.0.1:{port}"
-    cfg = replace(
-        cfg,
-        vehicle=replace(cfg.vehicle if cfg.vehicle else VehicleConfig(), url=url),
-        control=replace(cfg.control, auto_engage=True),  # the simulated pilot engages at once
-    )
+    state_dir = None
+    if cfg.placement.state_file == _DEFAULT_STATE_FILE:  # a demo does not write /var/lib
+        state_dir = tempfile.TemporaryDirectory(prefix="haptic-cbf-demo-")
+        cfg = replace(cfg, placement=replace(cfg.placement, state_file=str(Path(state_dir.name) / "placement.json")))
     process = None
     emulator: Any = None
-    if emulator_process:
-        process = subprocess.Popen(
-            [sys.executable, "-m", "sim.cli", "emulator", "--map", str(m.source), "--fixed-altitude",
-             "--listen", f"udp://127.0.0.1:{port}"],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-        )  # fmt: skip
-    else:
-        emulator = Emulator(EmulatorConfig(map=m, fixed_altitude=True), listen=[f"udp://127.0.0.1:{port}"])
-        emulator.start()
+    recorder: Any = None
+    if vehicle_url is None:
+        from sim import Emulator, EmulatorConfig
+
+        port = free_udp_port()
+        vehicle_url = f"udpin://127.0.0.1:{port}"
+        if emulator_process:
+            process = subprocess.Popen(
+                [sys.executable, "-m", "sim.cli", "emulator", "--map", str(m.source), "--fixed-altitude",
+                 "--connect", f"udp://127.0.0.1:{port}"],
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+            )  # fmt: skip
+        else:
+            base = emulator_config or EmulatorConfig(fixed_altitude=True)
+            emulator = Emulator(replace(base, map=m), connect=[f"udp://127.0.0.1:{port}"])
+            emulator.start()
+    elif truth is not None:
+        from sim.sitl import TruthRecorder
+
+        recorder = TruthRecorder(truth)
+        if vision is not None:  # one reader of the SIH truth port feeds both
+            vision.open()
+            recorder.forward = vision.handle
+        recorder.start()
+    cfg = replace(
+        cfg,
+        vehicle=replace(cfg.vehicle, url=vehicle_url),
+        control=replace(cfg.control, auto_engage=True),  # the simulated pilot engages at once
+    )
     service_ref: list[Service] = []
 
     def perceive() -> PilotView | None:
         if not service_ref:
             return None
         service = service_ref[0]
-        snap = service.vehicle_box.snapshot()
-        if not math.isfinite(snap.position[0]):
+        placed = service.vehicle_in_map()
+        if placed is None:
             return None
-        return PilotView(snap.position, snap.yaw, service.flying)
+        position, yaw = placed
+        return PilotView(position, yaw, service.flying)
 
     pilot = operator if operator is not None else WaypointPilot(m, perceive, teleop=cfg.params.teleop)
     device = create_device("sim", operator=pilot, realtime=True, **(device_options or {}))
@@ -126,20 +183,22 @@ async def run_demo(
     service_ref.append(service)
     stop = asyncio.Event()
     started = time.monotonic()
-
+    estimate: list[tuple[float, float, float]] = []
     interactive = sys.stdout.isatty()
     announced = 0
 
     async def watch() -> None:
         nonlocal announced
         while time.monotonic() - started < timeout_s:
+            placed = service.vehicle_in_map()
+            if placed is not None and service.phase.value in ("offboard", "priming", "hold"):
+                estimate.append((time.monotonic(), float(placed[0][0]), float(placed[0][1])))
             reached = getattr(pilot, "reached", [])
             while announced < len(reached):
                 print(f"  target {reached[announced] + 1} reached at {time.monotonic() - started:5.1f} s", flush=True)
                 announced += 1
             if interactive:
-                phase = service.phase.value
-                print(f"\r  {phase:10s} {time.monotonic() - started:6.1f} s ", end="", flush=True)
+                print(f"\r  {service.phase.value:10s} {time.monotonic() - started:6.1f} s ", end="", flush=True)
             if until_done and getattr(pilot, "done", False):
                 await asyncio.sleep(0.5)  # hover over the last target for a moment
                 break
@@ -148,7 +207,7 @@ async def run_demo(
                     crashed = emulator.vehicle.crashed
                 if crashed:
                     break
-            await asyncio.sleep(0.1)
+            await asyncio.sleep(0.05)
         stop.set()
 
     watcher = asyncio.create_task(watch())
@@ -162,18 +221,49 @@ async def run_demo(
         if process is not None:
             process.terminate()
             process.wait(10.0)
+        if recorder is not None:
+            recorder.stop()
+        if vision is not None:
+            vision.close()
+        if state_dir is not None:
+            state_dir.cleanup()
+    radius = cfg.params.vehicle_radius_m or m.vehicle_radius_m
     result = DemoResult(
         report=report,
         targets_reached=list(getattr(pilot, "reached", [])),
         targets_total=len(m.targets),
         flight_time_s=time.monotonic() - started,
     )
+    est = np.array(estimate, dtype=float).reshape(-1, 3)
+    result.estimate = est
+    if len(est):
+        clear = _clearances(m, est[:, 1:], radius)
+        result.min_clearance_estimate = float(clear.min())
+        dt = np.diff(est[:, 0], prepend=est[0, 0])
+        result.contact_time_estimate_s = float(dt[clear < 0.0].sum())
     if emulator is not None:
         with emulator.lock:
             state = emulator.vehicle.state()
             result.ground_truth = emulator.vehicle.ground_truth.as_array()
         result.crashed = bool(state.crashed)
         result.contact_time_s = float(state.contact_time)
+        truth_xy = result.ground_truth[:, 1:3]
+        result.min_clearance_truth = float(_clearances(m, truth_xy[::5], radius).min()) if len(truth_xy) else math.nan
+        result.truth = "emulator"
         result.emulator = emulator
         emulator.close()
+    elif recorder is not None and recorder.rows:
+        rows = recorder.array()
+        boot = recorder.boot_pose()
+        assert boot is not None
+        true_map = MapPlacement.at_start_pose(m, boot[0], boot[1], boot[2], align_heading=cfg.placement.align_heading)
+        flying = rows[:, 0] >= (est[0, 0] if len(est) else rows[-1, 0] + 1.0)
+        pts = np.array([true_map.to_map(n, e) for n, e in rows[flying][:, 1:3]]).reshape(-1, 2)
+        clear = _clearances(m, pts, radius)
+        if len(clear):
+            result.min_clearance_truth = float(clear.min())
+            dt = np.diff(rows[flying][:, 0], prepend=rows[flying][0, 0])
+            result.contact_time_s = float(dt[clear < 0.0].sum())
+        result.truth = truth.kind if truth is not None else ""
+        result.ground_truth = rows
     return result

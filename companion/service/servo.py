@@ -1,17 +1,24 @@
 """The haptic servo loop: a dedicated thread at the servo rate (1 kHz by default).
 
-Each tick: read the stylus, check every fault source, run the pure
-:class:`~companion.controller.TeleopController`, write the force, publish the command for
-the setpoint sender, and ping systemd's watchdog. The loop never waits on network I/O:
-vehicle state comes from a :class:`~companion.service.state.VehicleBox`, commands go out
-through a :class:`~companion.service.state.CommandBox`.
+Each tick: read the stylus, check every fault source, bring the vehicle state into the map
+frame (:class:`~companion.placement.MapPlacement`) and predict it over the autopilot's dead
+time (:class:`~companion.vehicle_model.SetpointHistory`), set the CBF margin from the
+estimator's reported accuracy, run the pure :class:`~companion.controller.TeleopController`,
+write the force, publish the command (back in the vehicle's local frame) for the setpoint
+sender, and ping systemd's watchdog. The loop never waits on network I/O: vehicle state
+comes from a :class:`~companion.service.state.VehicleBox`, commands go out through a
+:class:`~companion.service.state.CommandBox`.
 
-Faults (any one: force to zero on that tick, zero-velocity command, event; flying
-resumes only after the stylus has been back in the dead-zone): no fresh stylus sample
-within ``device_stale_s``; a non-finite sample (the driver rejects it); a stylus outside
-the device workspace; the vehicle state older than ``state_stale_s`` or missing; the
-link down; a tick that came ``stall_s`` late (the loop itself stalled); a filter fault
-in ``filter``/``both`` mode only flags an event (the braking command is already safe).
+Faults (any one: force to zero on that tick, zero-velocity command, one event when it
+starts; flying resumes only after the stylus has been back in the dead-zone): no fresh
+stylus sample within ``device_stale_s``; a non-finite sample (the driver rejects it); a
+stylus outside the device workspace; the vehicle state older than ``state_stale_s``; the
+link down; a tick that came ``stall_s`` late (the loop itself stalled); no usable
+estimator accuracy, or one that asks for more margin than ``estimator.max_margin_m``.
+Waiting states (no telemetry yet, no position yet, map not placed yet) hold the same way
+but are not faults. A filter that cannot certify its command (``relaxed``/``fallback``)
+in ``filter``/``both`` mode is reported once when it starts and once when it ends (with
+how many ticks it lasted); the braking or least-violating command it gives is flown.
 """
 
 from __future__ import annotations
@@ -28,12 +35,22 @@ from typing import Any
 import numpy as np
 
 from companion.controller import ControlOutput, Engagement, TeleopController, VehicleSample
-from companion.service.config import ControlConfig, SafetyConfig
+from companion.placement import MapPlacement
+from companion.service.config import ControlConfig, EstimatorConfig, SafetyConfig
 from companion.service.sdnotify import Notifier
-from companion.service.state import CommandBox, LinkStatus, SetpointCommand, VehicleBox
+from companion.service.state import (
+    Accuracy,
+    CommandBox,
+    LinkStatus,
+    PlacementBox,
+    SetpointCommand,
+    VehicleBox,
+    VehicleTelemetry,
+)
+from companion.vehicle_model import SetpointHistory, VelocityResponse, estimator_margin
 from drivers.errors import DeviceConnectionError, DeviceError, DeviceTimeoutError, ProtocolError
 
-__all__ = ["ServoLoop", "ServoStats", "TickRecord"]
+__all__ = ["ServoLoop", "ServoStats", "TickRecord", "margin_for"]
 
 log = logging.getLogger("haptic_cbf.servo")
 
@@ -112,6 +129,9 @@ class ServoLoop:
         control: ControlConfig,
         safety: SafetyConfig,
         *,
+        placement_box: PlacementBox | None = None,
+        estimator: EstimatorConfig | None = None,
+        response: VelocityResponse | None = None,
         notifier: Notifier | None = None,
         watchdog_interval_s: float | None = None,
         on_tick: Callable[[TickRecord], None] | None = None,
@@ -128,6 +148,15 @@ class ServoLoop:
         self.watchdog_interval_s = watchdog_interval_s
         self.on_tick = on_tick
         self.clock = clock
+        self.placement_box = placement_box
+        self.estimator = estimator or EstimatorConfig()
+        self.response = response
+        self.history = SetpointHistory(256)
+        # compile the prediction kernel now, not on the first tick that needs it (~0.3 s)
+        self.history.predict((0.0, 0.0), (0.0, 0.0), 0.0, 0.1, response or VelocityResponse())
+        self.margin_m = 0.0  #: the estimator margin (m) in force
+        self._filter_trouble: str | None = None
+        self._filter_trouble_ticks = 0
         self.period = 1.0 / control.servo_rate_hz
         self.engagement = Engagement()
         self.stats = ServoStats()
@@ -226,41 +255,47 @@ class ServoLoop:
                 fault = "stylus outside the device workspace"
         telemetry = self.vehicle_box.snapshot()
         state_age = now - telemetry.received
+        placement = self.placement_box.get() if self.placement_box is not None else _IDENTITY
         if fault is None:
             if not self.link_status.ever_connected:
                 fault = _WAITING_FOR_VEHICLE
             elif not self.link_status.connected or now - self.vehicle_box.last_message > safety.link_timeout_s:
                 fault = "link lost"
             elif not math.isfinite(telemetry.position[0]):
-                fault = "no vehicle state yet"
+                fault = _WAITING_FOR_POSITION
             elif state_age > safety.state_stale_s:
                 fault = f"vehicle state stale ({state_age * 1e3:.0f} ms old)"
+            elif placement is None:
+                fault = _WAITING_FOR_PLACEMENT
+        margin, estimator_problem = self._estimator_margin(telemetry, now, period)
+        if fault is None and estimator_problem is not None:
+            fault = estimator_problem
         output: ControlOutput | None = None
         vehicle: VehicleSample | None = None
         in_dead_zone = False
         filter_time = 0.0
-        if stylus is not None and math.isfinite(telemetry.position[0]):
-            position, velocity = telemetry.predicted(now)
-            vehicle = VehicleSample(position, velocity, telemetry.yaw)
+        if stylus is not None and math.isfinite(telemetry.position[0]) and placement is not None:
+            vehicle = self._vehicle_in_map(telemetry, placement, now)
+            if math.isfinite(margin):
+                self.controller.filter.set_extra_margin(min(margin, self.estimator.max_margin_m))
             output = self.controller.step(
                 np.asarray(stylus.position), bool(stylus.buttons & 1), bool(stylus.buttons & 2), vehicle
             )
             in_dead_zone = output.in_dead_zone
             filter_time = output.filter.solve_time_s
-            if output.filter_fault and self.controller.mode.value != "feedback":
-                self._event(now, "warning", f"filter fault: {output.filter.status.value} {output.filter.detail}")
             if output.filter.barrier_table.shape[0]:
                 self.stats.min_barrier = min(self.stats.min_barrier, output.filter.min_barrier)
         was_engaged = self.engagement.engaged
         engaged = self.engagement.update(fault, in_dead_zone)
+        self._report_filter(now, output, engaged)
         kind = _fault_kind(fault)
         if kind != self._last_fault:
-            if fault == _WAITING_FOR_VEHICLE:  # start-up, not a failure: held safe, not counted
-                self._event(now, "info", "waiting for vehicle telemetry (force zero, no setpoints flown)")
+            if fault in _WAITING:  # start-up, not a failure: held safe, not counted
+                self._event(now, "info", f"{fault} (force zero, no setpoints flown)")
             elif fault is not None:
                 self.stats.faults[kind or "fault"] += 1
                 self._event(now, "error", f"fault: {fault}")
-            elif self._last_fault is not None:
+            elif self._last_fault is not None and self._last_fault not in _WAITING:
                 self._event(now, "info", "fault cleared; centre the stylus to fly again")
             self._last_fault = kind
         if engaged and not was_engaged:
@@ -277,14 +312,14 @@ class ServoLoop:
                 self.device.command_force(force)
         except DeviceError as exc:
             self._event(now, "error", f"force write failed: {exc}")
-        if engaged and output is not None:
-            command = SetpointCommand(
-                float(output.velocity_setpoint[0]), float(output.velocity_setpoint[1]), float(output.yaw_rate),
-                True, now, self._last_sample_time,
-            )  # fmt: skip
-        else:
-            command = SetpointCommand(0.0, 0.0, 0.0, False, now, self._last_sample_time)
+        north = east = yaw_rate = 0.0
+        if engaged and output is not None and placement is not None:
+            north, east = placement.vector_to_local(float(output.velocity_setpoint[0]), float(output.velocity_setpoint[1]))
+            yaw_rate = float(output.yaw_rate)
+        command = SetpointCommand(north, east, yaw_rate, engaged and output is not None, now, self._last_sample_time)
         self.command_box.put(command)
+        if now - self.history.last_time >= _HISTORY_INTERVAL_S:
+            self.history.record(now, north, east)
         self.last_output = output
         self.stats.add(period, filter_time)
         self._last_tick = now
@@ -293,6 +328,48 @@ class ServoLoop:
         if self.on_tick is not None:
             self.on_tick(record)
         return record
+
+    def _vehicle_in_map(self, telemetry: VehicleTelemetry, placement: MapPlacement, now: float) -> VehicleSample:
+        """The vehicle in the map frame, predicted to when a command decided now takes effect."""
+        p, v = telemetry.position, telemetry.velocity
+        if self.response is not None:
+            (pn, pe), (vn, ve) = self.history.predict(
+                (p[0], p[1]), (v[0], v[1]), telemetry.received, now + self.response.delay_s, self.response
+            )
+        else:
+            age = max(0.0, now - telemetry.received)
+            pn, pe, vn, ve = p[0] + v[0] * age, p[1] + v[1] * age, v[0], v[1]
+        mn, me = placement.to_map(pn, pe)
+        mvn, mve = placement.vector_to_map(vn, ve)
+        return VehicleSample(np.array((mn, me)), np.array((mvn, mve)), placement.yaw_to_map(telemetry.yaw))
+
+    def _estimator_margin(self, telemetry: VehicleTelemetry, now: float, period: float) -> tuple[float, str | None]:
+        """The CBF margin (m) for the estimator's accuracy, rising at most 1 m/s, and the
+        problem with the estimator if there is one."""
+        target, problem = margin_for(telemetry.accuracy, now, self.estimator, self.controller.params.cbf.p)
+        if target > self.margin_m:
+            self.margin_m = min(target, self.margin_m + _MARGIN_RISE_MPS * max(period, self.period))
+        else:
+            self.margin_m = target
+        return (self.margin_m if problem is None else target), problem
+
+    def _report_filter(self, now: float, output: ControlOutput | None, engaged: bool) -> None:
+        """Edge-triggered filter events (filter/both mode): one when trouble starts, one when it ends."""
+        trouble = None
+        if output is not None and output.filter_fault and self.controller.mode.value != "feedback":
+            trouble = output.filter.status.value
+        if trouble == self._filter_trouble:
+            if trouble is not None:
+                self._filter_trouble_ticks += 1
+            return
+        if self._filter_trouble is not None:
+            self._event(now, "info", f"filter: {self._filter_trouble} for {self._filter_trouble_ticks} ticks, now certified")
+        if trouble is not None and output is not None:
+            self.stats.faults[f"filter {trouble}"] += 1
+            detail = f" ({output.filter.detail})" if output.filter.detail else ""
+            self._event(now, "warning", f"filter fault: {trouble}{detail}; flying its least-violating / braking command")
+        self._filter_trouble = trouble
+        self._filter_trouble_ticks = 1 if trouble is not None else 0
 
     def _ping_watchdog(self, now: float) -> None:
         """WATCHDOG=1 from the loop itself, and only while the setpoint sender is alive too."""
@@ -306,14 +383,47 @@ class ServoLoop:
         self._last_watchdog = now
 
 
-#: The fault state before the vehicle link has ever delivered telemetry.
-_WAITING_FOR_VEHICLE = "no telemetry yet"
+#: Waiting states: held safe like faults, but neither counted nor logged as errors.
+_WAITING_FOR_VEHICLE = "waiting for vehicle telemetry"
+_WAITING_FOR_POSITION = "waiting for the vehicle's position estimate"
+_WAITING_FOR_PLACEMENT = "waiting for the map to be placed (engage)"
+_WAITING = frozenset({_WAITING_FOR_VEHICLE, _WAITING_FOR_POSITION, _WAITING_FOR_PLACEMENT})
+_IDENTITY = MapPlacement()
+#: Setpoints are recorded for the prediction at most this often (s).
+_HISTORY_INTERVAL_S = 0.01
+#: The estimator margin rises at most this fast (m/s): a jump would be a step in the CBF.
+_MARGIN_RISE_MPS = 1.0
+
+
+def margin_for(accuracy: Accuracy, now: float, config: EstimatorConfig, p: float) -> tuple[float, str | None]:
+    """The estimator margin (m) for ``accuracy`` as of ``now`` and the problem that makes it
+    unusable (None if it is usable): not reported (and nothing configured), unhealthy, or
+    needing more than ``config.max_margin_m``."""
+    fresh = now - accuracy.received <= config.stale_s
+    if fresh and not accuracy.healthy:
+        return math.inf, f"estimator unhealthy: {accuracy.problem}"
+    sigma_p = accuracy.position_sigma_m if fresh and math.isfinite(accuracy.position_sigma_m) else config.position_sigma_m
+    sigma_v = (
+        accuracy.velocity_sigma_mps if fresh and math.isfinite(accuracy.velocity_sigma_mps) else config.velocity_sigma_mps
+    )
+    if sigma_p is None:
+        why = f"none for {now - accuracy.received:.1f} s" if math.isfinite(accuracy.received) else "none yet"
+        return math.inf, f"estimator accuracy not reported ({accuracy.source or 'no accuracy message'}: {why})"
+    margin = estimator_margin(sigma_p, sigma_v or 0.0, p, config.k_sigma)
+    if margin > config.max_margin_m:
+        source = accuracy.source if fresh and math.isfinite(accuracy.position_sigma_m) else "configured"
+        return margin, (
+            f"estimator accuracy too poor for the lane: {source} position {sigma_p:.2f} m, velocity "
+            f"{sigma_v or 0.0:.2f} m/s (1 sigma) needs {margin:.2f} m of CBF margin, more than "
+            f"estimator.max_margin_m = {config.max_margin_m:g} m"
+        )
+    return margin, None
 
 
 def _fault_kind(fault: str | None) -> str | None:
     """The fault's kind without its measured detail ("device stale: ... 40 ms" -> "device stale")."""
-    if fault is None:
-        return None
+    if fault is None or fault in _WAITING:
+        return fault
     for sep in (":", " (", " for "):
         fault = fault.split(sep)[0]
     return fault
