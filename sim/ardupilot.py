@@ -15,8 +15,10 @@ What a companion computer meets, and this flavour does:
   system_status STANDBY while landed (also armed, before takeoff), ACTIVE in the air,
   CRITICAL in a failsafe, BOOT for the first 2 s (GCS_MAVLink_Copter.cpp:67-83; probe).
 * Nothing streams until asked (GCS_MAVLink_Parameters.cpp:59-69, SITL fact 1): HEARTBEAT,
-  STATUSTEXT and replies only, per link, until SET_MESSAGE_INTERVAL. EXTENDED_SYS_STATE
-  is in no stream group. ODOMETRY and ESTIMATOR_STATUS are not sent at all: their
+  STATUSTEXT and replies only, per link, until SET_MESSAGE_INTERVAL or a ``MAVn_<group>``
+  stream-rate parameter (``MAV1_*`` the first link, ``MAV2_*`` the second; SITL fact 2:
+  MAV2_POSITION=10 gave GLOBAL_POSITION_INT at 10 Hz). EXTENDED_SYS_STATE is in no
+  stream group. ODOMETRY and ESTIMATOR_STATUS are not sent at all: their
   SET_MESSAGE_INTERVAL is DENIED with "No ap_message for mavlink id (N)" (probe;
   GCS_Common.cpp:1025-1200, facts 13.2). param3 != 0 is DENIED (GCS_Common.cpp:3159-3165).
 * Exactly one COMMAND_ACK per command (GCS_Common.cpp:5308-5330, facts 14.1).
@@ -184,6 +186,28 @@ def _p(name: str, ptype: int, default: float, lo: float, hi: float, unit: str, d
     return ParamSpec(name, ptype != PARAM_REAL32, default, lo, hi, unit, desc, ptype=ptype)
 
 
+#: The stream groups of the ``MAVn_*`` rate parameters (Hz) with the messages the emulator
+#: builds (GCS_MAVLink_Parameters.cpp:239-373, facts 13.3; EXTENDED_SYS_STATE is in none).
+STREAM_GROUPS: dict[str, tuple[int, ...]] = {
+    "EXT_STAT": (M.MAVLINK_MSG_ID_SYS_STATUS, M.MAVLINK_MSG_ID_GPS_RAW_INT),
+    "POSITION": (M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
+    "EXTRA1": (M.MAVLINK_MSG_ID_ATTITUDE,),
+    "EXTRA2": (M.MAVLINK_MSG_ID_VFR_HUD,),
+    "EXTRA3": (EKF_STATUS_REPORT_ID,),
+}
+#: ``MAVn_*`` for the first this many links (MAV1 = the first link; SITL fact 2)
+STREAM_LINKS = 3
+
+
+def stream_param(name: str) -> tuple[int, tuple[int, ...]] | None:
+    """(link index, message ids) of a ``MAVn_<GROUP>`` parameter, else None."""
+    if len(name) > 5 and name.startswith("MAV") and name[3].isdigit() and name[4] == "_":
+        group = STREAM_GROUPS.get(name[5:])
+        if group is not None:
+            return int(name[3]) - 1, group
+    return None
+
+
 #: Names, MAVLink types and defaults as the 4.7 SITL reports them (probe), ranges from
 #: the parameter docs (Parameters.cpp); SIM_* are the emulator's own.
 PARAM_SPECS: tuple[ParamSpec, ...] = (
@@ -219,6 +243,11 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     _p("PILOT_SPEED_UP", PARAM_INT16, 250, 50, 500, "cm/s", "Pilot climb speed"),
     _p("PILOT_SPEED_DN", PARAM_INT16, 0, 0, 500, "cm/s", "Pilot descent speed (0: PILOT_SPEED_UP)"),
     _p("SIM_RC_THR_PWM", PARAM_INT16, 1000, 900, 2100, "us", "Emulator: the RC throttle stick (SITL's RC: 1000)"),
+    *(
+        _p(f"MAV{n}_{group}", PARAM_INT16, 0, 0, 50, "Hz", f"Stream rate of the {group} group on MAVLink port {n}")
+        for n in range(1, STREAM_LINKS + 1)
+        for group in STREAM_GROUPS
+    ),
     _p("SIM_CRASH_SPD", PARAM_REAL32, 1.0, 0.01, 50.0, "m/s", "Emulator: normal impact speed that is a crash"),
     _p("SIM_SHAPE_ENA", PARAM_INT8, 1, 0, 1, "", "Emulator: 1 shape velocity targets (WPNAV_ACCEL, PSC_JERK_XY)"),
     _p("SIM_SP_DELAY", PARAM_REAL32, 0.0, 0.0, 2.0, "s", "Emulator: setpoint dead time of the velocity loop"),

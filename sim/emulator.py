@@ -55,7 +55,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as apm
 from pymavlink.dialects.v20 import common as mavlink
 
-from sim.ardupilot import EKF_STATUS_REPORT_ID, ArduCopterAutopilot
+from sim.ardupilot import EKF_STATUS_REPORT_ID, ArduCopterAutopilot, stream_param
 from sim.autopilot import (
     FORCE_MAGIC,
     AutopilotBase,
@@ -413,6 +413,7 @@ class Emulator:
             corrections = cfg.home_alt_corrections
             self.autopilot.home_alt_corrections = profile.home_alt_corrections if corrections is None else corrections
         self._streamable = flavour.streamable
+        self.params.listeners.append(self._stream_param_changed)
         self.stats = EmulatorStats()
         self.lock = threading.RLock()
         self._links: list[_LinkState] = []
@@ -503,11 +504,32 @@ class Emulator:
         with self.lock:
             ls = _LinkState(link, len(self._links), self)
             self._links.append(ls)
+            self._apply_stream_params(ls)
             if ls.fd is not None:
                 self._poller.register(ls.fd, select.POLLIN)
             else:
                 self._fd_less = True
         return link
+
+    def _apply_stream_params(self, ls: _LinkState) -> None:
+        """ArduPilot's MAVn_<group> rates for a new link (non-zero ones only)."""
+        if self.params.encoding != "cast":
+            return
+        for name in self.params.names:
+            sp = stream_param(name)
+            if sp is not None and sp[0] == ls.index and self.params[name] > 0:
+                for msg_id in sp[1]:
+                    if msg_id in self._builders:
+                        ls.set_rate(msg_id, self.params[name], self.config.rate_hz, self.vehicle.t)
+
+    def _stream_param_changed(self, name: str, value: float) -> None:
+        sp = stream_param(name) if self.params.encoding == "cast" else None
+        if sp is None or sp[0] >= len(self._links):
+            return
+        ls = self._links[sp[0]]
+        for msg_id in sp[1]:
+            if msg_id in self._builders:
+                ls.set_rate(msg_id, value, self.config.rate_hz, self.vehicle.t)
 
     @property
     def links(self) -> list[Link]:

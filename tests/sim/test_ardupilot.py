@@ -407,3 +407,33 @@ def test_gcs_failsafe_ignores_other_sysids_and_pilot_modes(hallway: Map) -> None
     finally:
         c.close()
         emu.close()
+
+
+def test_stream_rate_parameters_per_link(hallway: Map) -> None:
+    """MAVn_<group> (Hz) streams a group on the n-th link (SITL fact 2: MAV2_POSITION=10 ->
+    GLOBAL_POSITION_INT at 10 Hz on the second port; GCS_MAVLink_Parameters.cpp:239-373)."""
+    emu = Emulator(EmulatorConfig(map=hallway, autopilot="ardupilot", warmup_s=0.5, params={"MAV2_POSITION": 10}),
+                   listen=["udp://127.0.0.1:0", "udp://127.0.0.1:0"])  # fmt: skip
+    first, second = (MavClient(a) for a in emu.endpoint_addresses())
+    try:
+        for c in (first, second):
+            c.heartbeat()
+        run(emu, first, 1.0)
+        second.drain()
+        first.clear()
+        second.clear()
+        run(emu, first, 2.0)
+        second.drain()
+        n1 = Counter(m.get_type() for m in first.received)
+        n2 = Counter(m.get_type() for m in second.received)
+        assert n1["GLOBAL_POSITION_INT"] == 0 and n2["GLOBAL_POSITION_INT"] == pytest.approx(20, abs=1)
+        assert n2["LOCAL_POSITION_NED"] == pytest.approx(20, abs=1)
+        first.send(first.mav.param_set_encode(1, 1, b"MAV1_EXTRA1", 20.0, M.MAV_PARAM_TYPE_INT16))
+        run(emu, first, 0.1)
+        first.clear()
+        run(emu, first, 1.0)
+        assert Counter(m.get_type() for m in first.received)["ATTITUDE"] == pytest.approx(20, abs=1)
+    finally:
+        first.close()
+        second.close()
+        emu.close()
