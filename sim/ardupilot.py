@@ -813,7 +813,10 @@ class ArduCopterAutopilot(AutopilotBase):
                 self._fly(self._hold)
                 return
             vmax = (p["RTL_SPEED"] if p["RTL_SPEED"] > 0 else p["WPNAV_SPEED"]) / 100.0
-            speed = min(vmax, self.vehicle.params.pos_gain_xy * dist)
+            # WPNav stops at the waypoint: slow down within the stopping distance of half
+            # WPNAV_ACCEL (the loop's shaper and dead time lag behind the request)
+            brake = 0.5 * max(p["WPNAV_ACCEL"], 50.0) / 100.0
+            speed = min(vmax, math.sqrt(2.0 * brake * dist), 0.5 * self.vehicle.params.pos_gain_xy * dist)
             self._fly(Setpoint(position=(math.nan, math.nan, self._rtl_down),
                                velocity=(speed * dn / dist, speed * de / dist, math.nan), yaw=hold.yaw))  # fmt: skip
             return
@@ -851,10 +854,14 @@ class ArduCopterAutopilot(AutopilotBase):
         (and RTL's final descent) then disarms (SITL fact 11), other modes wait for
         DISARM_DELAY."""
         v = self.vehicle
-        if not v.armed or self.land_complete:
+        if not v.armed:
             return
         if not v.on_ground:
             self._ground_since = math.nan
+            if self.land_complete and not (self.mode == CopterMode.GUIDED and self._submode == "takeoff"):
+                self.land_complete = False  # off the ground (the climb of a takeoff clears it itself)
+            return
+        if self.land_complete:
             return
         if self._ground_since != self._ground_since:
             self._ground_since = self.time

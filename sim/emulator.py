@@ -196,7 +196,8 @@ class EmulatorConfig:
     alt m AMSL) of the autopilot's local origin (the boot position), from which
     GLOBAL_POSITION_INT / HOME_POSITION are computed (default: PX4 SITL's Zurich home);
     ``params``: parameter overrides (the flavour's names); ``fixed_altitude``: pin the
-    flight height to the map altitude; ``airborne``: start armed and hovering;
+    flight height to the map altitude; ``airborne``: start armed and hovering (at the map
+    altitude; 1.5 m in open space);
     ``signing_key``: 32-byte key enabling MAVLink 2 signing.
 
     Placement of the map (the autopilot knows nothing of it): the vehicle boots at
@@ -381,7 +382,7 @@ class Emulator:
         else:
             boot = (m.start.north, m.start.east) if m is not None else (0.0, 0.0)
         boot_yaw = cfg.boot_yaw if cfg.boot_yaw is not None else (m.start.yaw if m is not None else 0.0)
-        down = -m.altitude_m if (cfg.airborne and m is not None) else 0.0
+        down = -(m.altitude_m if m is not None else 1.5) if cfg.airborne else 0.0
         #: the vehicle: physics, collisions and ground truth, in the map frame
         self.vehicle = Vehicle(
             CollisionMap.from_map(m) if m is not None else None,
