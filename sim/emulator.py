@@ -414,6 +414,8 @@ class Emulator:
             corrections = cfg.home_alt_corrections
             self.autopilot.home_alt_corrections = profile.home_alt_corrections if corrections is None else corrections
         self._streamable = flavour.streamable
+        self._quaternion_at = math.nan
+        self._quaternion_cache = (1.0, 0.0, 0.0, 0.0)
         self.params.listeners.append(self._stream_param_changed)
         self.stats = EmulatorStats()
         self.lock = threading.RLock()
@@ -890,6 +892,14 @@ class Emulator:
         return (self._boot_ms(), roll, pitch, self.autopilot.yaw, 0.0, 0.0, v.yaw_rate)
 
     def _quaternion(self) -> tuple[float, float, float, float]:
+        t = self.vehicle.t
+        if t == self._quaternion_at:
+            return self._quaternion_cache
+        self._quaternion_at = t
+        self._quaternion_cache = self._compute_quaternion()
+        return self._quaternion_cache
+
+    def _compute_quaternion(self) -> tuple[float, float, float, float]:
         roll, pitch = self.vehicle.attitude()
         yaw = self.autopilot.yaw
         cr, sr = math.cos(roll / 2), math.sin(roll / 2)

@@ -767,7 +767,7 @@ class Vehicle:
     def step(self, dt: float) -> None:
         """Advance the physics by ``dt`` seconds (> 0)."""
         delayed = self._delayed
-        if delayed:
+        if delayed and delayed[0][0] <= self._x[_T] + 1e-12:
             now = self._x[_T] + 1e-12
             latest = self._setpoint
             while delayed and delayed[0][0] <= now:
