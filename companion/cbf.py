@@ -302,7 +302,8 @@ class CBFFilter:
         if not (math.isfinite(a) and math.isfinite(speed)):
             return self.barriers.wall_ids  # the kernel reports the bad input
         reach = (a + 2.0 * p * speed) / (p * p)
-        return self.barriers.candidates(float(position[0]), float(position[1]), reach, self._settings[2] - self.radius_m)
+        margin = self._settings[2] - self.radius_m
+        return self.barriers.candidates(float(position[0]), float(position[1]), reach, margin)
 
     def problem(
         self, position: np.ndarray, velocity: np.ndarray, u_ref: np.ndarray, *, cull: bool = True

@@ -7,10 +7,10 @@ measures exactly what the service flies.
     stylus (device frame) --rate control--> v_c --(v_c - v)/horizon--> u_ref
     u_ref --CBF-QP--> u_safe;  force law (N | PRF | CBF) --> F (world) --> device frame
     setpoint: v_c (mode ``feedback``, the paper) or the safe command (``filter``, ``both``):
-              v + u_safe*horizon for an ideal vehicle, or v_c + tau (u_safe - u_ref) for a
-              velocity loop with time constant tau (the command that makes that loop
-              accelerate at u_safe; exactly v_c when the filter does not intervene); inside
-              a barrier limited to the recovery speed.
+              v + u_safe*horizon for an ideal vehicle, or v_c + tau (u_safe - u_ref - b) for
+              a velocity loop with time constant tau and an estimated disturbance b (the
+              command that makes that loop accelerate at u_safe; v_c - tau b when the filter
+              does not intervene); inside a barrier limited to the recovery speed.
 
 :class:`Engagement` is the operator interlock: motion commands flow only after the
 stylus has been in the dead-zone, and again only after it has returned there following
@@ -59,11 +59,14 @@ class CommandMode(enum.Enum):
 
 @dataclass(frozen=True, slots=True)
 class VehicleSample:
-    """Vehicle state in the map frame: position (m, NED x, y[, z]), velocity (m/s), yaw (rad)."""
+    """Vehicle state in the map frame: position (m, NED x, y[, z]), velocity (m/s), yaw
+    (rad), and the velocity loop's disturbance acceleration (m/s^2) if it is estimated
+    (:class:`~companion.vehicle_model.DisturbanceObserver`), which the safe command cancels."""
 
     position: np.ndarray
     velocity: np.ndarray
     yaw: float
+    disturbance: tuple[float, float] = (0.0, 0.0)
 
 
 @dataclass(slots=True)
@@ -140,9 +143,10 @@ class TeleopController:
                 setpoint = safe_velocity(v, result.u, p.teleop)
             else:
                 tau = self.response.tau_s
+                bn, be = vehicle.disturbance
                 setpoint = np.array((
-                    float(command.velocity[0]) + tau * (float(result.u[0]) - float(u_ref[0])),
-                    float(command.velocity[1]) + tau * (float(result.u[1]) - float(u_ref[1])),
+                    float(command.velocity[0]) + tau * (float(result.u[0]) - float(u_ref[0]) - bn),
+                    float(command.velocity[1]) + tau * (float(result.u[1]) - float(u_ref[1]) - be),
                 ))  # fmt: skip
             if not (math.isfinite(setpoint[0]) and math.isfinite(setpoint[1])):
                 setpoint = np.zeros(2)
@@ -163,6 +167,31 @@ class TeleopController:
             in_dead_zone=command.in_dead_zone,
             filter_fault=fault,
         )
+
+
+    def stop_command(self, vehicle: VehicleSample) -> np.ndarray:
+        """The horizontal velocity setpoint (m/s, map frame) that brings the vehicle to a stop
+        under the CBF, whatever the command mode: the operator's command taken as zero and
+        filtered as in ``filter`` mode (so near a wall the stop backs off it rather than
+        coasting in). What the service flies on the way out, before handing over to the
+        autopilot's hold."""
+        p = self.params
+        v = vehicle.velocity
+        zero = np.zeros(2)
+        u_ref = reference_acceleration(zero, v, p.teleop)
+        result = self.filter.solve(vehicle.position, v, u_ref)
+        tau = self.response.tau_s if self.response is not None else p.teleop.horizon_s
+        bn, be = vehicle.disturbance
+        setpoint = np.array(
+            (tau * (float(result.u[0]) - float(u_ref[0]) - bn), tau * (float(result.u[1]) - float(u_ref[1]) - be))
+        )
+        if not (math.isfinite(setpoint[0]) and math.isfinite(setpoint[1])):
+            return zero
+        speed = math.hypot(setpoint[0], setpoint[1])
+        limit = p.cbf.recovery_speed_mps
+        if speed > limit:
+            setpoint = setpoint * (limit / speed)
+        return setpoint
 
 
 class EngagementState(enum.Enum):

@@ -137,8 +137,7 @@ class Fit:
             return f"the vehicle at map N {n:.2f} E {e:.2f} m is outside the map"
         if self.clearance < 0.0:
             return (
-                f"the vehicle disc overlaps {self.obstacle} by {-self.clearance:.2f} m "
-                f"(at map N {n:.2f} E {e:.2f} m)"
+                f"the vehicle disc overlaps {self.obstacle} by {-self.clearance:.2f} m (at map N {n:.2f} E {e:.2f} m)"
             )
         return f"the vehicle is {self.clearance:.2f} m clear of {self.obstacle} (at map N {n:.2f} E {e:.2f} m)"
 

@@ -37,6 +37,7 @@ import numpy as np
 from numba import njit
 
 __all__ = [
+    "DisturbanceObserver",
     "SetpointHistory",
     "VelocityFit",
     "VelocityResponse",
@@ -69,17 +70,19 @@ def velocity_for_acceleration(v: float, u: float, response: VelocityResponse) ->
 def _predict_kernel(
     times: np.ndarray, vns: np.ndarray, ves: np.ndarray, count: int, capacity: int,
     pn: float, pe: float, vn: float, ve: float, t_measured: float, t_target: float, tau: float, delay: float,
+    bn: float, be: float,
 ) -> tuple[float, float, float, float]:  # fmt: skip
     """See :meth:`SetpointHistory.predict` (in place of a Python loop: it runs every servo tick)."""
     n = min(count, capacity)
-    cn, ce = vn, ve  # no setpoint recorded yet: the velocity is held
+    sn, se = tau * bn, tau * be  # a disturbance b acts as a command offset of tau b
+    cn, ce = vn + sn, ve + se  # no setpoint recorded yet: the velocity is held (but for b)
     t = t_measured
     t_from = t_measured - delay
     for j in range(count - n, count):
         i = j % capacity
         ti = times[i]
         if ti <= t_from:
-            cn, ce = vns[i], ves[i]
+            cn, ce = vns[i] + sn, ves[i] + se
             continue
         t_act = ti + delay
         if t_act >= t_target:
@@ -93,7 +96,7 @@ def _predict_kernel(
             vn = cn + (vn - cn) * decay
             ve = ce + (ve - ce) * decay
             t = t_act
-        cn, ce = vns[i], ves[i]
+        cn, ce = vns[i] + sn, ves[i] + se
     dt = t_target - t
     if dt > 0.0:
         decay = math.exp(-dt / tau)
@@ -133,6 +136,15 @@ class SetpointHistory:
         self._ve[i] = ve
         self._count += 1
 
+    def acting(self, t: float) -> tuple[float, float] | None:
+        """The setpoint decided last at or before ``t`` (None if none was)."""
+        n = min(self._count, self.capacity)
+        for j in range(self._count - 1, self._count - n - 1, -1):
+            i = j % self.capacity
+            if self._t[i] <= t:
+                return float(self._vn[i]), float(self._ve[i])
+        return None
+
     def predict(
         self,
         position: tuple[float, float],
@@ -140,20 +152,73 @@ class SetpointHistory:
         t_measured: float,
         t_target: float,
         response: VelocityResponse,
+        disturbance: tuple[float, float] = (0.0, 0.0),
     ) -> tuple[tuple[float, float], tuple[float, float]]:
         """Position (m) and velocity (m/s) at ``t_target`` from a measurement at ``t_measured``,
         under the FOPDT ``response`` driven by the setpoints recorded here, each acting
-        ``delay`` after it was decided (with none recorded, the velocity is held).
+        ``delay`` after it was decided (with none recorded, the velocity is held), plus a
+        constant ``disturbance`` acceleration b (m/s^2): v' = (v_sp - v)/tau + b.
 
-        Exact for piecewise-constant setpoints: over a span dt with setpoint c,
+        Exact for piecewise-constant setpoints: over a span dt with c = v_sp + tau b,
         v <- c + (v - c) e^(-dt/tau), p <- p + c dt + (v - c) tau (1 - e^(-dt/tau)).
         """
         pn, pe, vn, ve = _predict_kernel(
             self._t, self._vn, self._ve, self._count, self.capacity,
             float(position[0]), float(position[1]), float(velocity[0]), float(velocity[1]),
             float(t_measured), float(t_target), response.tau_s, response.delay_s,
+            float(disturbance[0]), float(disturbance[1]),
         )  # fmt: skip
         return (pn, pe), (vn, ve)
+
+
+class DisturbanceObserver:
+    """What the FOPDT model leaves out, estimated from the telemetry: the acceleration
+    b = v' - (v_sp(t - delay) - v)/tau (m/s^2, per axis), low-pass filtered with time
+    constant ``time_constant_s`` and bounded by ``limit``.
+
+    A PX4 velocity loop runs a PI controller against drag: in cruise its integrator holds
+    the drag off (b < 0: the vehicle lags the setpoint), and after a stop command it keeps
+    pushing for a second or two (b > 0 along the old motion: measured on SIH, 0.1-0.2 m/s
+    of creep after a zero setpoint). Predicted with b, and cancelled in the safe command
+    (v_sp - tau b), the CBF holds for the loop as it is, not as the model has it."""
+
+    def __init__(self, time_constant_s: float = 0.8, limit: float = 3.0) -> None:
+        if not (time_constant_s > 0.0 and limit > 0.0):
+            raise ValueError("time_constant_s and limit must be > 0")
+        self.time_constant_s = float(time_constant_s)
+        self.limit = float(limit)
+        self.reset()
+
+    def reset(self) -> None:
+        self.value = (0.0, 0.0)
+        self._last: tuple[float, float, float] | None = None  # t, vn, ve
+
+    def update(self, t: float, velocity: tuple[float, float], acting: tuple[float, float], response: VelocityResponse) -> tuple[float, float]:  # noqa: E501
+        """A new velocity sample (m/s) at ``t`` (s), with the setpoint acting on the loop since
+        the previous one (m/s); returns the estimate (m/s^2)."""
+        vn, ve = float(velocity[0]), float(velocity[1])
+        last = self._last
+        self._last = (t, vn, ve)
+        if last is None or not all(math.isfinite(x) for x in (vn, ve, acting[0], acting[1])):
+            return self.value
+        dt = t - last[0]
+        if not 1e-3 <= dt <= 0.5:  # a gap (link loss) or a duplicate: start again
+            return self.value
+        tau = response.tau_s
+        # the model's own step over dt from the last sample, against what happened
+        decay = math.exp(-dt / tau)
+        model_n = acting[0] + (last[1] - acting[0]) * decay
+        model_e = acting[1] + (last[2] - acting[1]) * decay
+        gain = tau * (1.0 - decay)  # velocity change per unit b over dt
+        raw_n, raw_e = (vn - model_n) / gain, (ve - model_e) / gain
+        alpha = dt / (self.time_constant_s + dt)
+        bn = self.value[0] + alpha * (raw_n - self.value[0])
+        be = self.value[1] + alpha * (raw_e - self.value[1])
+        norm = math.hypot(bn, be)
+        if norm > self.limit:
+            bn, be = bn * self.limit / norm, be * self.limit / norm
+        self.value = (bn, be)
+        return self.value
 
 
 @dataclass(frozen=True, slots=True)

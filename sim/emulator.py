@@ -462,6 +462,7 @@ class Emulator:
             M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
             M.MAVLINK_MSG_ID_ESTIMATOR_STATUS: self._estimator_status,
             M.MAVLINK_MSG_ID_ODOMETRY: self._odometry,
+            M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: self._position_target,
             M.MAVLINK_MSG_ID_SIM_STATE: self._sim_state,
             M.MAVLINK_MSG_ID_HIL_STATE_QUATERNION: self._hil_state_quaternion,
             EKF_STATUS_REPORT_ID: self._ekf_status_report,
@@ -918,6 +919,35 @@ class Emulator:
         if not ap.position_valid():
             return None  # no estimate yet: PX4 publishes none, ArduPilot sends none (probe)
         return (self._boot_ms(), *ap.reported_kinematics())
+
+    def _position_target(self) -> tuple[Any, ...] | None:
+        """POSITION_TARGET_LOCAL_NED: the setpoint the loops fly, in the local frame; unset
+        components flagged in type_mask. Both autopilots send it (PX4 10 Hz by default on the
+        offboard link, SITL README fact 12; ArduCopter on request: the GUIDED target, zero
+        after GUID_TIMEOUT, mode_guided.cpp)."""
+        ap = self.autopilot
+        if not ap.vehicle.armed:
+            return None
+        sp = ap.vehicle.setpoint
+        frame = ap.frame
+        pn, pe = sp.position[0], sp.position[1]
+        if pn == pn and pe == pe:
+            pn, pe = frame.to_local(pn, pe)
+        vn, ve = frame.vector_to_local(sp.velocity[0], sp.velocity[1])
+        an, ae = frame.vector_to_local(sp.acceleration[0], sp.acceleration[1])
+        values = (pn, pe, sp.position[2], vn, ve, sp.velocity[2], an, ae, sp.acceleration[2])
+        mask = 0
+        for bit, value in enumerate(values):
+            if value != value:
+                mask |= 1 << bit
+        yaw = sp.yaw if sp.yaw == sp.yaw else 0.0
+        if sp.yaw != sp.yaw:
+            mask |= 1024
+        yaw_rate = sp.yaw_rate if sp.yaw_rate == sp.yaw_rate else 0.0
+        if sp.yaw_rate != sp.yaw_rate:
+            mask |= 2048
+        clean = tuple(v if v == v else 0.0 for v in values)
+        return (self._boot_ms(), M.MAV_FRAME_LOCAL_NED, mask, *clean, yaw, yaw_rate)
 
     def _heading_cdeg(self) -> int:
         return round(math.degrees(self.autopilot.yaw) * 100.0) % 36000

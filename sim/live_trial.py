@@ -81,6 +81,7 @@ class PathComparison:
 def run_live_trial(spec: TrialSpec, *, timeout_s: float = 200.0) -> LiveTrial:
     """Fly ``spec`` through emulator + service on loopback (real time: takes T_trial + ~10 s)."""
     from companion.service.demo import run_demo
+    from sim.emulator import EmulatorConfig
 
     ctx = _context(spec.map_name)
     m = ctx.map
@@ -93,9 +94,16 @@ def run_live_trial(spec: TrialSpec, *, timeout_s: float = 200.0) -> LiveTrial:
         assert live is not None
         if not service_ref:
             return Observation(np.array((m.start.north, m.start.east)), np.zeros(2), m.start.yaw, 0)
-        snap = service_ref[0].vehicle_box.snapshot()
-        position = snap.position[:2] if math.isfinite(snap.position[0]) else np.array((m.start.north, m.start.east))
-        live.flying = service_ref[0].flying
+        service = service_ref[0]
+        snap = service.vehicle_box.snapshot()
+        placement = service.placement_box.get()
+        if placement is None or not math.isfinite(snap.position[0]):
+            position, velocity, yaw = np.array((m.start.north, m.start.east)), np.zeros(2), m.start.yaw
+        else:  # the pilot sees the map, not the autopilot's local frame
+            position = np.array(placement.to_map(float(snap.position[0]), float(snap.position[1])))
+            velocity = np.array(placement.vector_to_map(float(snap.velocity[0]), float(snap.velocity[1])))
+            yaw = placement.yaw_to_map(snap.yaw)
+        live.flying = service.flying
         # the display's target counter
         while live.next_target < len(m.targets):
             target = m.targets[live.next_target]
@@ -103,7 +111,7 @@ def run_live_trial(spec: TrialSpec, *, timeout_s: float = 200.0) -> LiveTrial:
                 break
             live.reached.append(live.next_target)
             live.next_target += 1
-        return Observation(np.array(position), snap.velocity[:2].copy(), snap.yaw, live.next_target)
+        return Observation(position, velocity, yaw, live.next_target)
 
     pilot = Pilot(spec.pilot, ctx.route, ctx.scene, observe, rng, teleop=spec.params.teleop, springs=springs)
     live = _LivePilot(pilot, len(m.targets))
@@ -138,6 +146,8 @@ def run_live_trial(spec: TrialSpec, *, timeout_s: float = 200.0) -> LiveTrial:
             timeout_s=timeout_s,
             telemetry=_Watch(),
             device_options={"mass": Pilot.device_mass(spec.pilot), "springs": springs},
+            # the in-process trial flies the study's ideal vehicle: compare like with like
+            emulator_config=EmulatorConfig(fixed_altitude=True, realistic_loop=False, estimator="ideal"),
         )
     )
     truth = result.ground_truth

@@ -22,7 +22,8 @@ reported covariance) and sends it to PX4, whose EKF2 fuses it with
 rcS applies). It also sets the EKF origin (SET_GPS_GLOBAL_ORIGIN) as a ground station does
 indoors: PX4 without a global position cannot run Hold, nor arm in it
 (``commander/HealthAndArmingChecks/checks/modeCheck.cpp``: "No valid global position
-estimate" for the modes that need one, AUTO_LOITER among them). PX4 accepts ODOMETRY with ``estimator_type`` VISION as visual odometry, frame
+estimate" for the modes that need one, AUTO_LOITER among them). PX4 accepts ODOMETRY with
+``estimator_type`` VISION as visual odometry, frame
 LOCAL_NED (``src/modules/mavlink/mavlink_receiver.cpp``, ``handle_message_odometry``).
 """
 
@@ -134,7 +135,9 @@ class TruthRecorder:
                         0, 0, 0, 0, 0,
                     )  # fmt: skip
                     asked = time.monotonic()
-                msg = conn.recv_match(type=["HIL_STATE_QUATERNION", "SIM_STATE", "HEARTBEAT"], blocking=True, timeout=0.2)
+                msg = conn.recv_match(
+                    type=["HIL_STATE_QUATERNION", "SIM_STATE", "HEARTBEAT"], blocking=True, timeout=0.2
+                )
                 if msg is None:
                     continue
                 kind = msg.get_type()
@@ -192,7 +195,14 @@ class VisionBridge:
         rp, sv, sa = self.reported_sigma_m, sigma_mps, sigma_rad
         self._pose_cov = [math.nan] * 21
         self._vel_cov = [math.nan] * 21
-        for i, var in ((0, rp * rp), (6, rp * rp), (11, rp * rp), (15, 4 * sa * sa), (18, 4 * sa * sa), (20, 4 * sa * sa)):
+        for i, var in (
+            (0, rp * rp),
+            (6, rp * rp),
+            (11, rp * rp),
+            (15, 4 * sa * sa),
+            (18, 4 * sa * sa),
+            (20, 4 * sa * sa),
+        ):
             self._pose_cov[i] = var
         for i in (0, 6, 11):
             self._vel_cov[i] = 4 * sv * sv

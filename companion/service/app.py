@@ -27,13 +27,14 @@ Threads and tasks:
 
 Every way out (stop, SIGTERM/SIGINT, a timeout, an exception, a lost link) ends with
 zero force, the re-send stopped, and the vehicle reported holding (PX4 Hold, ArduPilot
-LOITER) or landing within ``safety.hold_timeout_s``; an unexpected exception returns exit
+BRAKE) or landing within ``safety.hold_timeout_s``; an unexpected exception returns exit
 code 1 so systemd restarts the service, which then resumes at the interlock.
 """
 
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import enum
 import faulthandler
@@ -72,8 +73,10 @@ _ENGAGE_HOLD_S = 1.0  # both buttons held this long engages
 _STREAM_GRACE_S = 3.0  # a requested stream must show up within this
 _TAKEOFF_TIMEOUT_S = 40.0
 _ARM_ATTEMPTS = 5
+_TARGET_TOLERANCE = 0.25  # m/s: the vehicle's velocity target against the setpoints sent
+_TARGET_MISMATCH_S = 0.5  # that long off: the setpoints are not arriving
 _RESUME_MAX_AGE_S = 1800.0  # a saved placement older than this is not resumed
-_BRAKE_S = 1.5  # at most this long of zero-velocity setpoints before leaving offboard
+_BRAKE_S = 1.4  # at most this long of stopping under the CBF before leaving offboard (holding < 2 s)
 _BRAKE_SPEED = 0.15  # m/s: slow enough to hand over to the autopilot's hold
 
 
@@ -194,10 +197,14 @@ class Service:
         self._target_down = -self.map.altitude_m
         self._offboard_since = math.inf
         self._commanding = False  #: setpoints may be in MAVSDK's re-send (offboard started)
-        self._hold_after_link_return = False
+        self._hold_wanted = False
+        self._hold_asked = -math.inf
         self._buttons_since = math.inf
         self._loop: asyncio.AbstractEventLoop | None = None
         self._watchdog_trip: float = math.nan
+        #: (monotonic s, north, east) of the setpoints sent in the last seconds (local m/s)
+        self._sent: collections.deque[tuple[float, float, float]] = collections.deque(maxlen=200)
+        self._target_mismatch_since = math.inf
 
     # ------------------------------------------------------------- control
     def request_engage(self) -> None:
@@ -347,9 +354,14 @@ class Service:
         est = self.config.estimator
         if est.position_sigma_m is None and quirks.assumed_sigma is not None:
             sigma_p, sigma_v = quirks.assumed_sigma
-            self.estimator = replace(est, position_sigma_m=sigma_p, velocity_sigma_mps=est.velocity_sigma_mps or sigma_v)
-            self._event("info", f"{quirks.display_name} reports no metric estimator accuracy: assuming "
-                                f"{sigma_p:g} m / {sigma_v:g} m/s (1 sigma) while it reports a healthy solution")  # fmt: skip
+            self.estimator = replace(
+                est, position_sigma_m=sigma_p, velocity_sigma_mps=est.velocity_sigma_mps or sigma_v
+            )
+            self._event(
+                "info",
+                f"{quirks.display_name} reports no metric estimator accuracy: assuming {sigma_p:g} m / "
+                f"{sigma_v:g} m/s (1 sigma) while it reports a healthy solution",
+            )
         for stream in quirks.streams:
             if stream.msg_id == 0:
                 continue  # HEARTBEAT: always sent, at the autopilot's own rate
@@ -360,7 +372,9 @@ class Service:
                 self._event("warning", f"requesting {stream.name} at {rate:g} Hz: {exc}")
                 continue
             if result != 0:
-                self._event("warning", f"{quirks.display_name} answered MAV_RESULT {result} to {stream.name} at {rate:g} Hz")
+                self._event(
+                    "warning", f"{quirks.display_name} answered MAV_RESULT {result} to {stream.name} at {rate:g} Hz"
+                )
         await self._check_failsafe_params()
         self._event(
             "info",
@@ -395,17 +409,17 @@ class Service:
         was = self.phase
         self.phase = FlightPhase.STOPPING
         self.notifier.stopping()
-        if self.servo is not None:
-            self.servo.stop()
         for task in tasks:
             task.cancel()
         if tasks:
             await asyncio.wait(tasks, timeout=2.0)
+        with contextlib.suppress(Exception):  # the servo (if alive) brakes under the CBF on the way
+            await asyncio.wait_for(self._leave_holding(was, "stopping"), self.config.safety.hold_timeout_s + 8.0)
+        if self.servo is not None:
+            self.servo.stop()
         if self._device is not None:
             with contextlib.suppress(Exception):
                 self._device.zero_force()
-        with contextlib.suppress(Exception):
-            await asyncio.wait_for(self._leave_holding(was, "stopping"), self.config.safety.hold_timeout_s + 8.0)
         if self.watchdog is not None:
             self.watchdog.stop()
         with contextlib.suppress(Exception):
@@ -432,22 +446,40 @@ class Service:
         self.notifier.close()
 
     async def _brake(self) -> None:
-        """Zero-velocity setpoints until the vehicle is slow (at most ``_BRAKE_S``), while the
-        link is up and offboard is active: the quickest stop of both autopilots' loops."""
+        """Stop under the CBF before handing over (at most ``_BRAKE_S``), while the link is up
+        and offboard is active: the servo's stop command (the operator's command taken as
+        zero and filtered: near a wall it backs off, where a zero setpoint would let PX4's
+        velocity loop coast on for a second), or zero velocity if the servo is gone. Ends
+        when the vehicle has been slow for 0.3 s."""
         if not (self._commanding and self.link_status.connected):
             return
-        deadline = time.monotonic() + _BRAKE_S
+        servo = self.servo if self.servo is not None and self.servo.alive else None
+        if servo is not None:
+            servo.braking = True
+        start = time.monotonic()
+        slow_since = math.inf
         with contextlib.suppress(LinkError):
-            while time.monotonic() < deadline:
-                await self.link.send_velocity(0.0, 0.0, 0.0, self._yaw_deg())
+            while time.monotonic() - start < _BRAKE_S:
+                north = east = 0.0
+                if servo is not None and servo.alive:
+                    command = self.command_box.get()
+                    if time.monotonic() - command.decided < self.config.safety.stall_s:
+                        north, east = command.north, command.east
+                await self.link.send_velocity(north, east, self._down_command(), self._yaw_deg())
+                now = time.monotonic()
                 snap = self.vehicle_box.snapshot()
-                if time.monotonic() - snap.received < 0.2 and float(np.hypot(*snap.velocity[:2])) < _BRAKE_SPEED:
+                slow = now - snap.received < 0.2 and float(np.hypot(*snap.velocity[:2])) < _BRAKE_SPEED
+                if not slow:
+                    slow_since = math.inf
+                elif not math.isfinite(slow_since):
+                    slow_since = now
+                if now - slow_since >= 0.3:
                     break
                 await asyncio.sleep(0.02)
 
     async def _leave_holding(self, was: FlightPhase, why: str) -> None:
         """Every way out: stop MAVSDK's re-send and make the vehicle hold (PX4 Hold, ArduPilot
-        LOITER), or leave it landing / on the ground; report what it does."""
+        BRAKE), or leave it landing / on the ground; report what it does."""
         quirks = self.quirks
         if quirks is None:
             return
@@ -506,13 +538,20 @@ class Service:
             self._yaw_setpoint = self.vehicle_box.snapshot().yaw
         return math.degrees(self._yaw_setpoint)
 
+    def _down_command(self) -> float:
+        """Vertical velocity (m/s, down) that holds the flight altitude."""
+        z = self.vehicle_box.snapshot().position[2]
+        if not math.isfinite(z):
+            return 0.0
+        return float(np.clip(self.config.vehicle.altitude_hold_gain * (self._target_down - z), -0.5, 0.5))
+
     def _end_hand_control(self, why: str, *, need_hold_on_return: bool = False) -> None:
         """Back to HOLD: the operator must re-engage; the servo re-centres first."""
         if self.phase in (FlightPhase.PRIMING, FlightPhase.OFFBOARD):
             self.phase = FlightPhase.HOLD
         self.link_status.offboard = False
         self._engage_requested.clear()
-        self._hold_after_link_return = self._hold_after_link_return or need_hold_on_return
+        self._hold_wanted = self._hold_wanted or need_hold_on_return
         if self.servo is not None:
             self.servo.engagement.require_centre(why)
 
@@ -521,7 +560,6 @@ class Service:
         """Velocity setpoints at the setpoint rate; zero when stalled, disengaged or faulted."""
         period = 1.0 / self.config.control.setpoint_rate_hz
         stall = self.config.safety.stall_s
-        gain = self.config.vehicle.altitude_hold_gain
         stalled = False
         next_time = time.monotonic()
         while True:
@@ -547,11 +585,10 @@ class Service:
                 if not math.isfinite(self._yaw_setpoint):
                     self._yaw_setpoint = telemetry.yaw
                 self._yaw_setpoint += yaw_rate * period
-                down = 0.0
-                if math.isfinite(telemetry.position[2]):
-                    down = float(np.clip(gain * (self._target_down - telemetry.position[2]), -0.5, 0.5))
+                down = self._down_command()
                 try:
                     await self.link.send_velocity(north, east, down, math.degrees(self._yaw_setpoint))
+                    self._sent.append((time.monotonic(), north, east))
                     self.link_status.setpoints_sent += 1
                     if north == 0.0 and east == 0.0:
                         self.link_status.zero_setpoints_sent += 1
@@ -587,12 +624,14 @@ class Service:
                         # MAVSDK's re-send stops at once; the Hold it then commands gets
                         # through if the uplink still works, else the autopilot's
                         # offboard-loss failsafe (set to Hold at start) takes over
-                        threading.Thread(target=self.link.stop_setpoints_now, name="stop-setpoints", daemon=True).start()
+                        threading.Thread(
+                            target=self.link.stop_setpoints_now, name="stop-setpoints", daemon=True
+                        ).start()
                         self._commanding = False
                         self._end_hand_control("link lost", need_hold_on_return=True)
                 else:
                     self._link_up.set()
-                    await self._after_link_return()
+                    self._event("info", "link back")
             if math.isfinite(self._watchdog_trip):
                 self._watchdog_trip = math.nan
                 self._event("error", "event loop was stuck while flying: the watchdog stopped the setpoints")
@@ -600,46 +639,96 @@ class Service:
                 self._end_hand_control("event loop stalled", need_hold_on_return=True)
             await asyncio.sleep(0.05)
 
-    async def _after_link_return(self) -> None:
-        """The link is back after a loss in flight: make sure the vehicle holds (PX4 keeps
-        OFFBOARD as the intended mode and would re-enter it on the first setpoint)."""
-        if not self._hold_after_link_return or self.quirks is None:
-            self._event("info", "link back")
+    async def _keep_holding(self) -> None:
+        """After hand control ended abnormally (link loss, setpoints not followed, a stuck
+        loop), command the hold mode until the vehicle has both acknowledged it and reports
+        it: PX4 keeps OFFBOARD as the intended mode through its offboard-loss failsafe and
+        would return to it on the first setpoint; ArduCopter hovers in GUIDED after
+        GUID_TIMEOUT and would fly the next one."""
+        quirks = self.quirks
+        if quirks is None or not self._hold_wanted or not self.link_status.connected:
             return
-        self._hold_after_link_return = False
-        hold = self.quirks.hold_mode
+        if time.monotonic() - self._hold_asked < 2.0:
+            return
+        self._hold_asked = time.monotonic()
+        snap = self.vehicle_box.snapshot()
+        if not snap.in_air or snap.mode in quirks.landing_modes:
+            self._hold_wanted = False
+            return
         try:
-            result = await self.link.set_mode(hold)
-            snap = self.vehicle_box.snapshot()
-            self._event("info", f"link back: commanded {hold} (MAV_RESULT {result}); vehicle reports "
-                                f"{snap.mode or 'unknown'}; re-engage to fly")  # fmt: skip
+            result = await self.link.set_mode(quirks.hold_mode)
         except LinkError as exc:
-            self._hold_after_link_return = True
-            self._event("warning", f"link back, but commanding {hold} failed ({exc}); will retry")
+            self._event("warning", f"commanding {quirks.hold_mode}: {exc} (retrying)")
+            return
+        if result == 0:
+            self._hold_wanted = False
+            self._event("info", f"commanded {quirks.hold_mode} (accepted; the vehicle reported {snap.mode or 'unknown'}"
+                                "): no motion until the operator re-engages")  # fmt: skip
+
+    def _not_following(self, now: float) -> str | None:
+        """Why the vehicle's reported velocity target matches none of the setpoints sent over
+        the last 0.6 s before it (None if it matches one, or if it reports no target): an
+        uplink that no longer arrives (ArduCopter then stops after GUID_TIMEOUT and hovers
+        in GUIDED, saying nothing else)."""
+        vn, ve, t = self.vehicle_box.target()
+        if now - t > 0.5 or not (math.isfinite(vn) and math.isfinite(ve)):
+            return None
+        window = [(n, e) for ts, n, e in self._sent if t - 0.8 <= ts <= t]
+        if len(window) < 5 or now - self._offboard_since < 1.5:
+            return None
+        error = min(math.hypot(vn - n, ve - e) for n, e in window)
+        if error <= _TARGET_TOLERANCE:
+            return None
+        n, e = window[-1]
+        return (
+            f"it flies a velocity target of ({vn:.2f}, {ve:.2f}) m/s while the service sends ({n:.2f}, {e:.2f})"
+            " (setpoints not arriving?)"
+        )
 
     async def _mode_monitor(self) -> None:
-        """The vehicle leaving offboard by itself ends hand control."""
+        """The vehicle leaving offboard by itself, or no longer flying the setpoints sent,
+        ends hand control."""
         while True:
             await asyncio.sleep(0.05)
             quirks = self.quirks
+            if self.phase is FlightPhase.HOLD:
+                await self._keep_holding()
             if quirks is None or self.phase is not FlightPhase.OFFBOARD or not self.link_status.connected:
+                self._target_mismatch_since = math.inf
+                continue
+            now = time.monotonic()
+            why = self._not_following(now)
+            if why is None:
+                self._target_mismatch_since = math.inf
+            elif not math.isfinite(self._target_mismatch_since):
+                self._target_mismatch_since = now
+            elif now - self._target_mismatch_since > _TARGET_MISMATCH_S:
+                self._event("error", f"the vehicle is not flying the service's setpoints: {why}: hand control ends")
+                # stops MAVSDK's re-send (no motion when the uplink returns) and asks for BRAKE/Hold
+                threading.Thread(target=self.link.stop_setpoints_now, name="stop-setpoints", daemon=True).start()
+                self._commanding = False
+                self._end_hand_control("setpoints not followed", need_hold_on_return=True)
                 continue
             snap = self.vehicle_box.snapshot()
             if snap.mode_received <= self._offboard_since or quirks.is_offboard(snap.mode):
                 continue
             mode = snap.mode or "unknown"
-            if quirks.is_holding(mode):
-                self._event("error", f"the vehicle left offboard for {mode} (offboard-loss failsafe?): hand control ends")
-                with contextlib.suppress(LinkError):
-                    await self.link.stop_offboard()  # stops the re-send; it holds already
+            holding = quirks.is_holding(mode)
+            # first stop sending (the phase), then the re-send: setpoints that reach PX4 later
+            # would take it back to OFFBOARD, its intended mode through the failsafe
+            self._commanding = False
+            self._end_hand_control(f"vehicle in {mode}", need_hold_on_return=holding)
+            if holding:
+                self._event(
+                    "error", f"the vehicle left offboard for {mode} (offboard-loss failsafe?): hand control ends"
+                )
+                threading.Thread(target=self.link.stop_setpoints_now, name="stop-setpoints", daemon=True).start()
             else:
                 self._event(
                     "error",
                     f"the vehicle left offboard for {mode} (autopilot failsafe or pilot take-over): hand control ends;"
                     " not overriding the autopilot",
                 )
-            self._commanding = False
-            self._end_hand_control(f"vehicle in {mode}")
 
     async def _servo_monitor(self) -> None:
         """Forward servo events to the log; end the run if the servo thread died."""
@@ -745,6 +834,7 @@ class Service:
         if self.servo is not None:
             self.servo.engagement.require_centre("entering offboard")
         await self._start_offboard()
+        self._hold_wanted = False
         self.link_status.offboard = True
         self.phase = FlightPhase.OFFBOARD
         self._event("info", "offboard: the operator flies (centre the stylus to engage)")
@@ -801,11 +891,15 @@ class Service:
         ]  # fmt: skip
         if missing:
             return "no " + ", no ".join(missing) + f" within {_STREAM_GRACE_S:g} s of asking"
-        _margin, problem = margin_for(self.vehicle_box.snapshot().accuracy, now, self.estimator, self.config.params.cbf.p)
+        _margin, problem = margin_for(
+            self.vehicle_box.snapshot().accuracy, now, self.estimator, self.config.params.cbf.p
+        )
         return problem
 
     def _estimator_margin_now(self, now: float) -> float:
-        margin, _problem = margin_for(self.vehicle_box.snapshot().accuracy, now, self.estimator, self.config.params.cbf.p)
+        margin, _problem = margin_for(
+            self.vehicle_box.snapshot().accuracy, now, self.estimator, self.config.params.cbf.p
+        )
         return margin
 
     def _check_fit(self, when: str) -> None:

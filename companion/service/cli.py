@@ -146,7 +146,7 @@ def _demo(args: argparse.Namespace) -> int:
         from sim import EmulatorConfig
 
         emulator_config = EmulatorConfig(fixed_altitude=True, autopilot=args.autopilot)
-        print(f"starting the {args.autopilot} emulator, the simulated Touch and pilot, and the service on 127.0.0.1 ...",
+        print(f"starting the {args.autopilot} emulator, the simulated Touch and pilot, and the service on 127.0.0.1",
               flush=True)  # fmt: skip
     result = asyncio.run(
         run_demo(

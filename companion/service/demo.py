@@ -73,9 +73,7 @@ class DemoResult:
     def summary(self) -> str:
         servo = self.report.servo
         nan = math.nan
-        truth = (
-            f"{self.min_clearance_truth:.3f} m ({self.truth})" if math.isfinite(self.min_clearance_truth) else "-"
-        )
+        truth = f"{self.min_clearance_truth:.3f} m ({self.truth})" if math.isfinite(self.min_clearance_truth) else "-"
         lines = [
             f"targets reached     {len(self.targets_reached)}/{self.targets_total}",
             f"crash               {'yes' if self.crashed else 'no'}",
@@ -151,6 +149,10 @@ async def run_demo(
             base = emulator_config or EmulatorConfig(fixed_altitude=True)
             emulator = Emulator(replace(base, map=m), connect=[f"udp://127.0.0.1:{port}"])
             emulator.start()
+        if cfg.vehicle.estimator_settle_s is None:
+            # the built-in vehicle's estimator is steady from the start (PX4 SIH's GNSS-grade
+            # one is not: there the autopilot's default of 15 s stands)
+            cfg = replace(cfg, vehicle=replace(cfg.vehicle, estimator_settle_s=1.0))
     elif truth is not None:
         from sim.sitl import TruthRecorder
 

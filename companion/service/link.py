@@ -123,7 +123,7 @@ class VehicleLink(abc.ABC):
 
     @abc.abstractmethod
     async def stop_offboard(self) -> None:
-        """Stop the setpoint re-send and command the hold mode (PX4 Hold; ArduPilot LOITER)."""
+        """Stop the setpoint re-send and command the hold mode (PX4 Hold; ArduPilot BRAKE with MAVSDK 4.1)."""
 
     @abc.abstractmethod
     def stop_setpoints_now(self) -> None:
@@ -178,7 +178,9 @@ class _Worker:
         self._queue.put(None)
 
 
-def _resolve(loop: asyncio.AbstractEventLoop, future: asyncio.Future[Any], result: Any, exc: BaseException | None) -> None:
+def _resolve(
+    loop: asyncio.AbstractEventLoop, future: asyncio.Future[Any], result: Any, exc: BaseException | None
+) -> None:
     def apply() -> None:
         if future.done():
             return
@@ -364,6 +366,9 @@ class MavsdkLink(VehicleLink):
                 box.update_accuracy(math.nan, math.nan, name, now, healthy=not problem, problem=problem)
             elif name == "SYS_STATUS":
                 box.note("SYS_STATUS", now)
+            elif name == "POSITION_TARGET_LOCAL_NED":
+                if not int(fields.get("type_mask", 0)) & (8 | 16):  # velocity set
+                    box.update_target(float(fields.get("vx", math.nan)), float(fields.get("vy", math.nan)), now)
             elif name == "COMMAND_ACK":
                 with self._acks_lock:
                     self._acks.append(CommandAck(int(fields.get("command", -1)), int(fields.get("result", -1)), now))
@@ -376,7 +381,9 @@ class MavsdkLink(VehicleLink):
         tel.subscribe_home(home)
         tel.subscribe_health(health)
         tel.subscribe_status_text(status_text)
-        names = ["HEARTBEAT", "COMMAND_ACK", "SYS_STATUS", *([quirks.accuracy_stream] if quirks.accuracy_stream else [])]
+        names = ["HEARTBEAT", "COMMAND_ACK", "SYS_STATUS", "POSITION_TARGET_LOCAL_NED"]
+        if quirks.accuracy_stream:
+            names.append(quirks.accuracy_stream)
         for name in names:
             direct.subscribe_message(name, raw)
 
@@ -394,7 +401,9 @@ class MavsdkLink(VehicleLink):
         fields = {"target_system": self._sysid, "target_component": 1, "command": command, "confirmation": 0,
                   **{f"param{i + 1}": float(v) for i, v in enumerate(p)}}  # fmt: skip
         message = self._message_type("COMMAND_LONG", 0, 0, self._sysid, 1, json.dumps(fields))
-        ack = await _within(self._commands.submit(lambda: self._direct.send_command(message)), self.command_timeout_s, what)
+        ack = await _within(
+            self._commands.submit(lambda: self._direct.send_command(message)), self.command_timeout_s, what
+        )
         try:
             return int(json.loads(ack.fields_json or "{}").get("result", -1))
         except ValueError:
@@ -434,7 +443,9 @@ class MavsdkLink(VehicleLink):
 
     async def send_velocity(self, north: float, east: float, down: float, yaw_deg: float) -> None:
         setpoint = self._velocity_type(north, east, down, yaw_deg)
-        await _within(self._setpoints.submit(lambda: self._offboard.set_velocity_ned(setpoint)), 1.0, "velocity setpoint")
+        await _within(
+            self._setpoints.submit(lambda: self._offboard.set_velocity_ned(setpoint)), 1.0, "velocity setpoint"
+        )
 
     async def start_offboard(self) -> None:
         await _within(self._commands.submit(self._offboard.start), self.command_timeout_s, "start offboard")

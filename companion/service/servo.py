@@ -47,7 +47,7 @@ from companion.service.state import (
     VehicleBox,
     VehicleTelemetry,
 )
-from companion.vehicle_model import SetpointHistory, VelocityResponse, estimator_margin
+from companion.vehicle_model import DisturbanceObserver, SetpointHistory, VelocityResponse, estimator_margin
 from drivers.errors import DeviceConnectionError, DeviceError, DeviceTimeoutError, ProtocolError
 
 __all__ = ["ServoLoop", "ServoStats", "TickRecord", "margin_for"]
@@ -152,9 +152,14 @@ class ServoLoop:
         self.estimator = estimator or EstimatorConfig()
         self.response = response
         self.history = SetpointHistory(256)
+        self.disturbance = DisturbanceObserver()
+        self._dob_sample = -math.inf  #: telemetry time the observer last saw
         # compile the prediction kernel now, not on the first tick that needs it (~0.3 s)
         self.history.predict((0.0, 0.0), (0.0, 0.0), 0.0, 0.1, response or VelocityResponse())
         self.margin_m = 0.0  #: the estimator margin (m) in force
+        #: set on the way out: the command is the CBF's stop (TeleopController.stop_command)
+        #: and the force zero, whatever the operator does
+        self.braking = False
         self._filter_trouble: str | None = None
         self._filter_trouble_ticks = 0
         self.period = 1.0 / control.servo_rate_hz
@@ -301,7 +306,7 @@ class ServoLoop:
         if engaged and not was_engaged:
             self._event(now, "info", "engaged")
         force = (0.0, 0.0, 0.0)
-        if engaged and output is not None:
+        if engaged and output is not None and not self.braking:
             force = (float(output.force_device[0]), float(output.force_device[1]), float(output.force_device[2]))
         if self.control.render_springs and stylus is not None:
             force = _add(force, _paper_springs(stylus.position, stylus.velocity))
@@ -313,8 +318,14 @@ class ServoLoop:
         except DeviceError as exc:
             self._event(now, "error", f"force write failed: {exc}")
         north = east = yaw_rate = 0.0
-        if engaged and output is not None and placement is not None:
-            north, east = placement.vector_to_local(float(output.velocity_setpoint[0]), float(output.velocity_setpoint[1]))
+        if self.braking:
+            if vehicle is not None and placement is not None and fault is None:
+                stop = self.controller.stop_command(vehicle)
+                north, east = placement.vector_to_local(float(stop[0]), float(stop[1]))
+        elif engaged and output is not None and placement is not None:
+            north, east = placement.vector_to_local(
+                float(output.velocity_setpoint[0]), float(output.velocity_setpoint[1])
+            )
             yaw_rate = float(output.yaw_rate)
         command = SetpointCommand(north, east, yaw_rate, engaged and output is not None, now, self._last_sample_time)
         self.command_box.put(command)
@@ -332,16 +343,24 @@ class ServoLoop:
     def _vehicle_in_map(self, telemetry: VehicleTelemetry, placement: MapPlacement, now: float) -> VehicleSample:
         """The vehicle in the map frame, predicted to when a command decided now takes effect."""
         p, v = telemetry.position, telemetry.velocity
+        b = (0.0, 0.0)
         if self.response is not None:
+            if telemetry.received != self._dob_sample:
+                self._dob_sample = telemetry.received
+                acting = self.history.acting(telemetry.received - self.response.delay_s)
+                if acting is not None:
+                    self.disturbance.update(telemetry.received, (v[0], v[1]), acting, self.response)
+            b = self.disturbance.value
             (pn, pe), (vn, ve) = self.history.predict(
-                (p[0], p[1]), (v[0], v[1]), telemetry.received, now + self.response.delay_s, self.response
+                (p[0], p[1]), (v[0], v[1]), telemetry.received, now + self.response.delay_s, self.response, b
             )
         else:
             age = max(0.0, now - telemetry.received)
             pn, pe, vn, ve = p[0] + v[0] * age, p[1] + v[1] * age, v[0], v[1]
         mn, me = placement.to_map(pn, pe)
         mvn, mve = placement.vector_to_map(vn, ve)
-        return VehicleSample(np.array((mn, me)), np.array((mvn, mve)), placement.yaw_to_map(telemetry.yaw))
+        mb = placement.vector_to_map(b[0], b[1])
+        return VehicleSample(np.array((mn, me)), np.array((mvn, mve)), placement.yaw_to_map(telemetry.yaw), mb)
 
     def _estimator_margin(self, telemetry: VehicleTelemetry, now: float, period: float) -> tuple[float, str | None]:
         """The CBF margin (m) for the estimator's accuracy, rising at most 1 m/s, and the
@@ -363,11 +382,15 @@ class ServoLoop:
                 self._filter_trouble_ticks += 1
             return
         if self._filter_trouble is not None:
-            self._event(now, "info", f"filter: {self._filter_trouble} for {self._filter_trouble_ticks} ticks, now certified")
+            self._event(
+                now, "info", f"filter: {self._filter_trouble} for {self._filter_trouble_ticks} ticks, now certified"
+            )
         if trouble is not None and output is not None:
             self.stats.faults[f"filter {trouble}"] += 1
             detail = f" ({output.filter.detail})" if output.filter.detail else ""
-            self._event(now, "warning", f"filter fault: {trouble}{detail}; flying its least-violating / braking command")
+            self._event(
+                now, "warning", f"filter fault: {trouble}{detail}; flying its least-violating / braking command"
+            )
         self._filter_trouble = trouble
         self._filter_trouble_ticks = 1 if trouble is not None else 0
 
@@ -402,9 +425,13 @@ def margin_for(accuracy: Accuracy, now: float, config: EstimatorConfig, p: float
     fresh = now - accuracy.received <= config.stale_s
     if fresh and not accuracy.healthy:
         return math.inf, f"estimator unhealthy: {accuracy.problem}"
-    sigma_p = accuracy.position_sigma_m if fresh and math.isfinite(accuracy.position_sigma_m) else config.position_sigma_m
+    sigma_p = (
+        accuracy.position_sigma_m if fresh and math.isfinite(accuracy.position_sigma_m) else config.position_sigma_m
+    )
     sigma_v = (
-        accuracy.velocity_sigma_mps if fresh and math.isfinite(accuracy.velocity_sigma_mps) else config.velocity_sigma_mps
+        accuracy.velocity_sigma_mps
+        if fresh and math.isfinite(accuracy.velocity_sigma_mps)
+        else config.velocity_sigma_mps
     )
     if sigma_p is None:
         why = f"none for {now - accuracy.received:.1f} s" if math.isfinite(accuracy.received) else "none yet"

@@ -110,6 +110,7 @@ class VehicleBox:
         self._accuracy = Accuracy()
         self._home: tuple[float, float, float, float, float, float] | None = None
         self._resets = 0
+        self._target = (math.nan, math.nan, -math.inf)
         self.seen: dict[str, float] = {}
         self.texts: list[tuple[float, int, str]] = []  #: STATUSTEXT (monotonic s, severity, text), last 200
         self.last_message = -math.inf  #: monotonic s of the newest telemetry of any kind
@@ -119,7 +120,12 @@ class VehicleBox:
         self.last_message = t
 
     def update_position_velocity(
-        self, position: np.ndarray, velocity: np.ndarray, now: float | None = None, *, source: str = "LOCAL_POSITION_NED"
+        self,
+        position: np.ndarray,
+        velocity: np.ndarray,
+        now: float | None = None,
+        *,
+        source: str = "LOCAL_POSITION_NED",
     ) -> None:
         t = time.monotonic() if now is None else now
         p = np.asarray(position, dtype=float)
@@ -177,6 +183,18 @@ class VehicleBox:
         with self._lock:
             self._home = (lat, lon, alt, north, east, down)
             self._touch("HOME_POSITION", t)
+
+    def update_target(self, vn: float, ve: float, now: float | None = None) -> None:
+        """The horizontal velocity target the autopilot reports flying (m/s, POSITION_TARGET_LOCAL_NED)."""
+        t = time.monotonic() if now is None else now
+        with self._lock:
+            self._target = (float(vn), float(ve), t)
+            self._touch("POSITION_TARGET_LOCAL_NED", t)
+
+    def target(self) -> tuple[float, float, float]:
+        """(vn, ve, monotonic s) of the last reported velocity target (NaN, NaN, -inf: none)."""
+        with self._lock:
+            return self._target
 
     def note(self, name: str, now: float | None = None) -> None:
         """A message the service reads arrived (for streams whose content lives elsewhere)."""

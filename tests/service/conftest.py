@@ -1,15 +1,16 @@
 """Helpers for the service tests: an emulator + simulated Touch + service flight on loopback,
-a UDP proxy that can drop the link, and fault-injecting device wrappers."""
+a relay that can cut the link, the emulator's mode log, and fault-injecting device wrappers."""
 
 from __future__ import annotations
 
 import asyncio
 import math
-import socket
+import tempfile
 import threading
 import time
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -17,73 +18,22 @@ import pytest
 
 from companion.maps import Map, load_map
 from companion.service.app import Service, ServiceReport
-from companion.service.config import ControlConfig, ServiceConfig, VehicleConfig
+from companion.service.config import (
+    ControlConfig,
+    PlacementConfig,
+    PlacementMode,
+    SafetyConfig,
+    ServiceConfig,
+    VehicleConfig,
+)
 from companion.service.demo import free_udp_port
+from sim.relay import UdpRelay
 from sim.waypoint_pilot import PilotView
 
 
 @pytest.fixture(scope="session")
 def hallway() -> Map:
     return load_map("paper_hallway")
-
-
-class UdpProxy:
-    """Forwards UDP between a client (the service) and a server (the emulator) on 127.0.0.1;
-    ``drop = True`` silently discards everything in both directions."""
-
-    def __init__(self, server_port: int) -> None:
-        self.server = ("127.0.0.1", server_port)
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", 0))
-        self.sock.settimeout(0.05)
-        self.upstream = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.upstream.bind(("127.0.0.1", 0))
-        self.upstream.settimeout(0.05)
-        self.port = self.sock.getsockname()[1]
-        self.client: tuple[str, int] | None = None
-        self.drop = False
-        self.dropped = 0
-        self._stop = threading.Event()
-        self._threads = [
-            threading.Thread(target=self._down, daemon=True),
-            threading.Thread(target=self._up, daemon=True),
-        ]
-        for t in self._threads:
-            t.start()
-
-    def _down(self) -> None:  # client -> server
-        while not self._stop.is_set():
-            try:
-                data, addr = self.sock.recvfrom(65535)
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            self.client = addr
-            if self.drop:
-                self.dropped += 1
-                continue
-            self.upstream.sendto(data, self.server)
-
-    def _up(self) -> None:  # server -> client
-        while not self._stop.is_set():
-            try:
-                data, _ = self.upstream.recvfrom(65535)
-            except TimeoutError:
-                continue
-            except OSError:
-                return
-            if self.drop or self.client is None:
-                self.dropped += 1
-                continue
-            self.sock.sendto(data, self.client)
-
-    def close(self) -> None:
-        self._stop.set()
-        for t in self._threads:
-            t.join(1.0)
-        self.sock.close()
-        self.upstream.close()
 
 
 class FaultyDevice:
@@ -117,10 +67,18 @@ class Flight:
     service: Service
     emulator: Any
     device: Any
-    proxy: UdpProxy | None
+    relay: UdpRelay | None
     report: ServiceReport | None = None
+    marks: dict[str, float] = field(default_factory=dict)
+    modes: ModeLog | None = None
+    task: asyncio.Task[ServiceReport] | None = None
+
+    @property
+    def proxy(self) -> UdpRelay | None:
+        return self.relay
 
     def truth(self) -> np.ndarray:
+        """The emulator's ground truth rows (map frame)."""
         with self.emulator.lock:
             return self.emulator.vehicle.ground_truth.as_array()
 
@@ -130,15 +88,22 @@ class Flight:
         return self.truth()[:, GROUND_TRUTH_FIELDS.index(name)]
 
     def mode(self) -> str:
-        from sim.autopilot import MODE_NAMES
-
         with self.emulator.lock:
-            return MODE_NAMES.get(self.emulator.autopilot.mode, str(self.emulator.autopilot.mode))
+            return str(self.emulator.autopilot.mode_name)
 
     def velocity(self) -> np.ndarray:
         with self.emulator.lock:
             s = self.emulator.vehicle.state()
         return np.array(s.velocity[:2])
+
+    def sim_time(self) -> float:
+        with self.emulator.lock:
+            return float(self.emulator.vehicle.t)
+
+    def mark(self, name: str) -> float:
+        """Record the emulator's time now under ``name`` (s of simulated time)."""
+        self.marks[name] = self.sim_time()
+        return self.marks[name]
 
 
 async def wait_until(predicate: Callable[[], bool], timeout: float, what: str) -> None:
@@ -147,6 +112,61 @@ async def wait_until(predicate: Callable[[], bool], timeout: float, what: str) -
         if time.monotonic() > deadline:
             raise AssertionError(f"timed out after {timeout} s waiting for {what}")
         await asyncio.sleep(0.02)
+
+
+class ModeLog:
+    """The emulator's flight modes over simulated time, sampled every 10 ms in a thread."""
+
+    def __init__(self, emulator: Any) -> None:
+        self.emulator = emulator
+        self.modes: list[tuple[float, str]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.01):
+            with self.emulator.lock:
+                t, name = float(self.emulator.vehicle.t), str(self.emulator.autopilot.mode_name)
+            if not self.modes or self.modes[-1][1] != name:
+                self.modes.append((t, name))
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+
+    def first_after(self, t: float, names: set[str]) -> float:
+        return next((ts for ts, name in self.modes if ts >= t and name in names), math.inf)
+
+    def at(self, t: float) -> str:
+        current = ""
+        for ts, name in self.modes:
+            if ts > t:
+                break
+            current = name
+        return current
+
+
+def local_placement(m: Map) -> PlacementConfig:
+    """The emulator boots at the map's start: local (0, 0) is the map's start, so the map's
+    origin is at minus the start in the local frame."""
+    return PlacementConfig(mode=PlacementMode.LOCAL, north_m=-m.start.north, east_m=-m.start.east, yaw_deg=0.0)
+
+
+def flight_config(
+    m: Map, url: str, control: ControlConfig | None, *, airborne: bool, state_file: str, **sections: dict[str, Any]
+) -> ServiceConfig:
+    """The service config the tests fly with: fast start-up (no settling, no process exit on a
+    stalled loop: it would end pytest), the map placed for an airborne start."""
+    cfg = ServiceConfig(
+        control=replace(control or ControlConfig(), auto_engage=True),
+        vehicle=VehicleConfig(url=url, connect_timeout_s=20.0, estimator_settle_s=0.2, ready_timeout_s=30.0),
+        safety=SafetyConfig(hang_exit_s=0.0),
+        placement=local_placement(m) if airborne else PlacementConfig(state_file=state_file),
+    )
+    for section, values in sections.items():
+        cfg = replace(cfg, **{section: replace(getattr(cfg, section), **values)})
+    return cfg
 
 
 def run_flight(
@@ -161,52 +181,75 @@ def run_flight(
     controller: Any = None,
     timeout_s: float = 120.0,
     fixed_altitude: bool = True,
+    autopilot: str = "px4",
+    emulator: dict[str, Any] | None = None,
+    config: dict[str, dict[str, Any]] | None = None,
+    wait_flying: bool = True,
+    modes: bool = False,
+    drop_ids: set[int] | None = None,
+    drop_up_ids: set[int] | None = None,
 ) -> Flight:
-    """Fly ``scenario`` once the service is flying; returns the finished flight."""
+    """Fly ``scenario`` once the service is flying (or at once, ``wait_flying=False``);
+    returns the finished flight. The emulator sends to the service as PX4 SITL does
+    (``--connect``), optionally through a :class:`sim.relay.UdpRelay` that can cut it
+    (``drop_ids`` / ``drop_up_ids``: messages the relay drops from the start)."""
     from drivers import create_device
     from sim import Emulator, EmulatorConfig
 
     async def main() -> Flight:
-        port = free_udp_port()
-        emulator = Emulator(
-            EmulatorConfig(map=m, fixed_altitude=fixed_altitude, airborne=airborne), listen=[f"udp://127.0.0.1:{port}"]
+        service_port = free_udp_port()
+        relay = UdpRelay(0, service_port) if use_proxy else None
+        if relay is not None:
+            relay.drop_ids = set(drop_ids or ())
+            relay.drop_up_ids = set(drop_up_ids or ())
+        target = relay.vehicle_port if relay is not None else service_port
+        options: dict[str, Any] = {"warmup_s": 0.5} if autopilot == "ardupilot" else {}
+        options.update(emulator or {})
+        emu = Emulator(
+            EmulatorConfig(map=m, fixed_altitude=fixed_altitude, airborne=airborne, autopilot=autopilot, **options),
+            connect=[f"udp://127.0.0.1:{target}"],
         )
-        emulator.start()
-        proxy = UdpProxy(port) if use_proxy else None
-        url = f"udpout://127.0.0.1:{proxy.port if proxy else port}"
-        cfg = ServiceConfig(
-            control=replace(control or ControlConfig(), auto_engage=True),
-            vehicle=VehicleConfig(url=url, connect_timeout_s=20.0),
-        )
-        box: list[Service] = []
+        emu.start()
+        mode_log = ModeLog(emu) if modes else None
+        with tempfile.TemporaryDirectory(prefix="haptic-cbf-test-") as tmp:
+            cfg = flight_config(
+                m, f"udpin://127.0.0.1:{service_port}", control, airborne=airborne,
+                state_file=str(Path(tmp) / "placement.json"), **(config or {}),
+            )  # fmt: skip
+            box: list[Service] = []
 
-        def perceive() -> PilotView | None:
-            if not box:
-                return None
-            snap = box[0].vehicle_box.snapshot()
-            if not math.isfinite(snap.position[0]):
-                return None
-            return PilotView(snap.position, snap.yaw, box[0].flying)
+            def perceive() -> PilotView | None:
+                if not box:
+                    return None
+                placed = box[0].vehicle_in_map()
+                if placed is None:
+                    return None
+                return PilotView(placed[0], placed[1], box[0].flying)
 
-        device = create_device("sim", operator=operator_factory(perceive), realtime=True)
-        device.open()
-        used = wrap_device(device) if wrap_device else device
-        service = Service(cfg, device=used, map=m, controller=controller)
-        box.append(service)
-        flight = Flight(service, emulator, used, proxy)
-        stop = asyncio.Event()
-        task = asyncio.create_task(service.run(stop=stop))
-        try:
-            await asyncio.wait_for(_wait_flying(service, task), 40.0)
-            await asyncio.wait_for(scenario(flight), timeout_s)
-        finally:
-            stop.set()
-            flight.report = await asyncio.wait_for(task, 20.0)
-            device.close()
-            if proxy:
-                proxy.close()
-            emulator.stop()
-            emulator.close()
+            device = create_device("sim", operator=operator_factory(perceive), realtime=True)
+            device.open()
+            used = wrap_device(device) if wrap_device else device
+            service = Service(cfg, device=used, map=m, controller=controller)
+            box.append(service)
+            flight = Flight(service, emu, used, relay, modes=mode_log)
+            stop = asyncio.Event()
+            task = asyncio.create_task(service.run(stop=stop))
+            flight.task = task
+            try:
+                if wait_flying:
+                    await asyncio.wait_for(_wait_flying(service, task), 60.0)
+                await asyncio.wait_for(scenario(flight), timeout_s)
+            finally:
+                stop.set()
+                flight.report = await asyncio.wait_for(task, 30.0)
+                device.close()
+                if relay:
+                    relay.close()
+                if mode_log is not None:
+                    await asyncio.sleep(0.3)
+                    mode_log.stop()
+                emu.stop()
+                emu.close()
         return flight
 
     return asyncio.run(main())
@@ -216,6 +259,8 @@ async def _wait_flying(service: Service, task: asyncio.Task[Any]) -> None:
     while not service.flying:
         if task.done():
             raise AssertionError(f"service ended before flying: {task.result()}")
+        if service.report.refusals:
+            raise AssertionError(f"service refused to fly: {service.report.refusals}")
         await asyncio.sleep(0.05)
 
 

@@ -24,7 +24,7 @@ def test_example_config_in_systemd_loads() -> None:
     cfg = load_config(ROOT / "systemd" / "config.example.toml")
     assert cfg.control.condition is Condition.CBF and cfg.control.mode is CommandMode.FEEDBACK
     assert cfg.device["backend"] == "touch"
-    assert cfg.params.cbf.margin_m == 0.05
+    assert cfg.params.cbf.margin_m == ServiceConfig().params.cbf.margin_m == 0.1  # the example agrees
 
 
 def test_precedence(tmp_path: Path) -> None:
@@ -55,6 +55,14 @@ def test_precedence(tmp_path: Path) -> None:
         ("[params.cbf]\nq = 0", "params.cbf.q: unknown key"),
         ("[device]\nport = 3", "device: must be a table with backend"),
         ("map = 3", "map: must be a map name or path"),
+        ('[placement]\nmode = "gps"', "placement.mode: must be start-pose, local or geodetic"),
+        ('[placement]\nmode = "geodetic"', "placement: mode geodetic needs latitude_deg and longitude_deg"),
+        ("[placement]\nlatitude_deg = 95.0", "placement.latitude_deg: must be in (-90, 90)"),
+        ("[estimator]\nk_sigma = -1", "estimator.k_sigma: must be > 0"),
+        ("[estimator]\nsigma = 1", "estimator.sigma: unknown key"),
+        ("[vehicle]\noffboard_loss_timeout_s = 3.0", "vehicle.offboard_loss_timeout_s: must be in [0.1, 1.0]"),
+        ("[vehicle]\nset_failsafe_params = 1", "vehicle.set_failsafe_params: must be true or false"),
+        ("[safety]\nhang_exit_s = 0.5", "safety.hang_exit_s: must be 0 (off) or >= 1 s"),
         ("control = = 1", "not valid TOML"),
     ],
 )
@@ -69,4 +77,5 @@ def test_bad_config_names_file_and_key(tmp_path: Path, text: str, words: str) ->
 def test_defaults_without_any_file() -> None:
     cfg = ServiceConfig()
     assert cfg.control.servo_rate_hz == 1000.0 and cfg.control.setpoint_rate_hz == 50.0
-    assert cfg.vehicle.url.startswith("udpout://127.0.0.1")
+    assert cfg.vehicle.url == "udpin://0.0.0.0:14540"  # where PX4 SITL sends its offboard link
+    assert cfg.placement.mode.value == "start-pose" and cfg.safety.hold_timeout_s == 2.0

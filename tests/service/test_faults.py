@@ -18,10 +18,13 @@ SETPOINT_DT = 0.02  # s, the emulator records ground truth at 50 Hz
 
 
 def setpoint_speed(flight: Flight, since: float) -> np.ndarray:
-    """Commanded horizontal speed (m/s) in the emulator's ground truth after emulator time ``since``."""
+    """Horizontal speed (m/s) of the setpoints the emulator received from its time ``since``
+    on. Its ground truth records the setpoint its velocity loop flies, which comes the
+    loop's dead time (PX4: 0.25 s, identified on SITL) after it arrived."""
+    delay = flight.emulator.vehicle.params.vel_delay_s
     t = flight.column("t")
     sp = np.hypot(flight.column("sp_v_north"), flight.column("sp_v_east"))
-    return sp[t >= since]
+    return sp[t >= since + delay]
 
 
 def emulator_time(flight: Flight) -> float:
@@ -140,13 +143,13 @@ def test_link_loss_stops_commands_and_offboard_is_not_reentered(hallway) -> None
 
     async def scenario(flight: Flight) -> None:
         await flying_forward(hand, 0.8)(flight)
-        assert flight.proxy is not None
-        flight.proxy.drop = True
+        assert flight.relay is not None
+        flight.relay.drop_down = flight.relay.drop_up = True
         await wait_until(lambda: not flight.service.link_status.connected, 3.0, "the service to see the loss")
         marks["force_during"] = float(np.linalg.norm(flight.device.applied_force))
-        await asyncio.sleep(2.0)  # beyond COM_OF_LOSS_T = 1 s: PX4's failsafe acts
+        await asyncio.sleep(2.0)  # beyond COM_OF_LOSS_T = 0.5 s (the service set it): PX4's failsafe acts
         marks["mode_during"] = flight.mode()
-        flight.proxy.drop = False
+        flight.relay.drop_down = flight.relay.drop_up = False
         await wait_until(lambda: flight.service.link_status.connected, 5.0, "the link to return")
         await asyncio.sleep(2.0)
         marks["mode_after"] = flight.mode()
@@ -156,8 +159,8 @@ def test_link_loss_stops_commands_and_offboard_is_not_reentered(hallway) -> None
     assert flight.report is not None
     assert "link lost" in flight.report.faults
     assert marks["force_during"] == 0.0
-    assert marks["mode_during"] != "Offboard"
-    assert marks["mode_after"] != "Offboard"  # no automatic re-entry
+    assert marks["mode_during"] == "Hold"
+    assert marks["mode_after"] == "Hold"  # no automatic re-entry
     assert marks["phase_after"] is FlightPhase.HOLD
 
 
@@ -195,8 +198,8 @@ def test_filter_fault_brakes_never_the_raw_command(hallway) -> None:
     out = flight.service.servo.last_output
     assert out is not None and out.filter.status is FilterStatus.FALLBACK
     speeds = setpoint_speed(flight, marks["fault"] + 0.1)
-    # braking: v + (-p v) * horizon = 0 for p = 2, horizon = 0.5 -- never the operator's 1.2 m/s
-    assert speeds.max() < 0.2
+    # braking: v + tau (-p v - u_ref) + v_c ~ 0 for p = 2, tau 0.51 -- never the operator's 1.2 m/s
+    assert speeds.max() < 0.3
     assert any("filter fault" in text for _, _, text in flight.report.events)
 
 

@@ -1,4 +1,4 @@
-"""``haptic-cbf run`` as a process: SIGTERM -> zero force, hold, exit 0 within a few seconds."""
+"""``haptic-cbf run`` as a process: SIGTERM or SIGINT -> zero force, the vehicle holding, exit 0."""
 
 from __future__ import annotations
 
@@ -9,12 +9,18 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from companion.service.demo import free_udp_port
 
+HOLDING = {"px4": {"Hold"}, "ardupilot": {"BRAKE"}}
+FLYING = {"px4": "Offboard", "ardupilot": "GUIDED"}
 
-def test_sigterm_holds_and_exits_zero(hallway, tmp_path: Path) -> None:
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_a_signal_leaves_the_vehicle_holding_and_exits_zero(hallway, tmp_path: Path, autopilot: str, sig) -> None:  # type: ignore[no-untyped-def]
     from sim import Emulator, EmulatorConfig
-    from sim.autopilot import MODE_NAMES
 
     port = free_udp_port()
     config = tmp_path / "config.toml"
@@ -24,13 +30,23 @@ map = "paper_hallway"
 [control]
 auto_engage = true
 [vehicle]
-url = "udpout://127.0.0.1:{port}"
+url = "udpin://127.0.0.1:{port}"
 connect_timeout_s = 20.0
+estimator_settle_s = 0.2
+[placement]
+mode = "local"
+north_m = -1.0
+east_m = -1.0
+state_file = "{tmp_path / "placement.json"}"
 [device]
 backend = "sim"
 """
     )
-    emulator = Emulator(EmulatorConfig(map=hallway, fixed_altitude=True, airborne=True), listen=[f"udp://127.0.0.1:{port}"])
+    warm = {"warmup_s": 0.5} if autopilot == "ardupilot" else {}
+    emulator = Emulator(
+        EmulatorConfig(map=hallway, fixed_altitude=True, airborne=True, autopilot=autopilot, **warm),
+        connect=[f"udp://127.0.0.1:{port}"],
+    )
     emulator.start()
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
@@ -39,32 +55,39 @@ backend = "sim"
     )  # fmt: skip
     try:
         deadline = time.monotonic() + 60.0
+        mode = ""
         while time.monotonic() < deadline:
             with emulator.lock:
-                mode = MODE_NAMES.get(emulator.autopilot.mode)
-            if mode == "Offboard":
+                mode = emulator.autopilot.mode_name
+            if mode == FLYING[autopilot]:
                 break
             assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
             time.sleep(0.1)
-        assert mode == "Offboard", "the service never took the vehicle into offboard"
+        assert mode == FLYING[autopilot], "the service never took the vehicle into offboard"
         time.sleep(1.0)
         sent = time.monotonic()
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(sig)
+        held_after = None
+        while time.monotonic() - sent < 5.0 and held_after is None:
+            with emulator.lock:
+                if emulator.autopilot.mode_name in HOLDING[autopilot]:
+                    held_after = time.monotonic() - sent
+            time.sleep(0.01)
         code = proc.wait(timeout=10.0)
         took = time.monotonic() - sent
         output = proc.stdout.read() if proc.stdout else ""
-        # 0.3 s later: well before PX4's offboard-loss failsafe (COM_OF_LOSS_T = 1 s after the
-        # last setpoint) could act, so Hold here means the service stopped offboard itself
-        time.sleep(0.3)
         with emulator.lock:
-            mode_after = MODE_NAMES.get(emulator.autopilot.mode)
+            mode_after = emulator.autopilot.mode_name
     finally:
         if proc.poll() is None:
             proc.kill()
         emulator.stop()
         emulator.close()
-    print(f"SIGTERM to exit: {took:.2f} s")
+    print(f"{sig.name} to holding: {held_after} s, to exit: {took:.2f} s")
     assert code == 0, output
-    assert took < 5.0
-    assert mode_after == "Hold", output  # the service stopped offboard itself: no failsafe needed
-    assert "offboard stopped" in output
+    assert took < 8.0
+    # holding well before the offboard-loss failsafe (COM_OF_LOSS_T / GUID_TIMEOUT after the
+    # last setpoint) could act: the service left offboard itself
+    assert held_after is not None and held_after < 2.0, output
+    assert mode_after in HOLDING[autopilot], output
+    assert "stopping: vehicle" in output

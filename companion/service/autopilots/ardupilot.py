@@ -5,10 +5,12 @@ Sources: the ArduPilot tree at 90700977 (paths below), MAVSDK's ArduPilot mappin
 and of this project.
 
 - Modes: HEARTBEAT ``custom_mode`` is the copter mode number (``ArduCopter/mode.h:77-109``).
-  MAVSDK's offboard is GUIDED (4); ``offboard.stop()`` sets LOITER (5), which in SITL
-  (no RC) decelerated from 1 m/s over 1.5 m and then held position and height; BRAKE (17)
-  is not armable and stopped no shorter there. Zero-velocity setpoints in GUIDED stopped
-  from 1 m/s in 0.8 m, so the service brakes in GUIDED first, then leaves to LOITER.
+  MAVSDK's offboard is GUIDED (4). MAVSDK 4.1's ``offboard.stop()`` leaves it for BRAKE
+  (17; measured on SITL: HEARTBEAT custom_mode 17), which decelerated from 1 m/s over
+  1.5 m and then held position and height. The service holds in BRAKE too, never in
+  LOITER: LOITER, POSHOLD and ALT_HOLD fly the RC sticks, and with SITL's throttle stick
+  low LOITER descends to the ground (measured). Zero-velocity setpoints in GUIDED stopped
+  from 1 m/s in 0.8 m, so the service brakes in GUIDED first, then leaves.
 - Nothing streams until asked: every stream rate defaults to 0
   (``libraries/GCS_MAVLink/GCS_MAVLink_Parameters.cpp:59-69``); EXTENDED_SYS_STATE is in no
   stream group at all. The service requests each message with SET_MESSAGE_INTERVAL.
@@ -59,8 +61,8 @@ ARDUPILOT = AutopilotQuirks(
     name="ardupilot",
     display_name="ArduPilot",
     offboard_mode="GUIDED",
-    hold_mode="LOITER",
-    hold_modes=frozenset({"LOITER", "BRAKE", "POSHOLD"}),
+    hold_mode="BRAKE",
+    hold_modes=frozenset({"BRAKE", "LOITER", "POSHOLD"}),
     landing_modes=frozenset({"LAND", "RTL", "SMART_RTL", "AUTO_RTL"}),
     velocity=VelocityResponse(tau_s=0.46, delay_s=0.32),
     settle_s=2.0,
@@ -70,12 +72,18 @@ ARDUPILOT = AutopilotQuirks(
         Stream("EXTENDED_SYS_STATE", 245, 5.0, why="landed state (in no stream group: only on request)"),
         Stream("HOME_POSITION", 242, 1.0, required=False, why="home (geodetic placement)"),
         Stream("SYS_STATUS", 1, 2.0, why="health"),
+        Stream(
+            "POSITION_TARGET_LOCAL_NED", 85, 10.0, required=False, why="the setpoint the vehicle flies (uplink check)"
+        ),
         Stream("EKF_STATUS_REPORT", 193, 2.0, why="estimator health (flags, test ratios)"),
         Stream("HEARTBEAT", 0, 0.0, why="mode and armed state"),
     ),
     failsafe_params=(
         FailsafeParam(
-            "GUID_TIMEOUT", True, lambda value, t: 0.0 < value <= t + 1e-6, lambda t: max(t, 0.1),
+            "GUID_TIMEOUT",
+            True,
+            lambda value, t: 0.0 < value <= t + 1e-6,
+            lambda t: max(t, 0.1),
             "GUIDED setpoint timeout (s; ArduCopter's default 3 s keeps flying the last velocity that long)",
         ),
     ),

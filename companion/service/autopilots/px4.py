@@ -69,16 +69,25 @@ PX4 = AutopilotQuirks(
         Stream("EXTENDED_SYS_STATE", 245, 5.0, why="landed state"),
         Stream("HOME_POSITION", 242, 1.0, required=False, why="home (geodetic placement; PX4 without GNSS has none)"),
         Stream("SYS_STATUS", 1, 2.0, why="health"),
+        Stream(
+            "POSITION_TARGET_LOCAL_NED", 85, 10.0, required=False, why="the setpoint the vehicle flies (uplink check)"
+        ),
         Stream("ODOMETRY", 331, 10.0, why="estimator accuracy (covariances)"),
         Stream("HEARTBEAT", 0, 0.0, why="mode and armed state (PX4 sends 1 Hz and refuses other rates)"),
     ),
     failsafe_params=(
         FailsafeParam(
-            "COM_OBL_RC_ACT", False, lambda value, _t: round(value) == 5, lambda _t: 5.0,
+            "COM_OBL_RC_ACT",
+            False,
+            lambda value, _t: round(value) == 5,
+            lambda _t: 5.0,
             "offboard-loss action (5 = Hold; PX4's default 0 falls through to NAV_RCL_ACT = Return without RC)",
         ),
         FailsafeParam(
-            "COM_OF_LOSS_T", True, lambda value, t: 0.0 < value <= t + 1e-6, lambda t: t,
+            "COM_OF_LOSS_T",
+            True,
+            lambda value, t: 0.0 < value <= t + 1e-6,
+            lambda t: t,
             "offboard-loss timeout (s)",
         ),
     ),

@@ -1,0 +1,215 @@
+"""The service against real PX4 and ArduCopter SITLs (opt-in: see conftest.py).
+
+Every number asserted here is read from the autopilot's own log after the flight; each
+test prints what it measured (``pytest -s``)."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+
+import pytest
+from conftest import (
+    SitlFlight,
+    fly,
+    needs_ardupilot,
+    needs_px4,
+    start_ardupilot,
+    start_px4,
+    timeline,
+    until_flying,
+    wait_until,
+)
+
+HOLD = {"px4": {"HOLD"}, "ardupilot": {"BRAKE", "LOITER"}}
+
+
+def start(kind: str, run_dir, vision: bool = True):  # type: ignore[no-untyped-def]
+    return start_px4(run_dir, vision=vision) if kind == "px4" else start_ardupilot(run_dir)
+
+
+AUTOPILOTS = [pytest.param("px4", marks=needs_px4), pytest.param("ardupilot", marks=needs_ardupilot)]
+
+
+async def cruise(flight: SitlFlight, seconds: float = 3.0, speed: float = 0.6) -> None:
+    """Fly north up the hallway's first lane."""
+    await until_flying(flight)
+    flight.hand.command(forward_mps=speed)
+    await asyncio.sleep(seconds)
+
+
+# ------------------------------------------------------------------ hallway flights
+@needs_px4
+def test_px4_gps_grade_estimator_is_refused(run_dir) -> None:  # type: ignore[no-untyped-def]
+    sitl = start_px4(run_dir, vision=False)
+    try:
+
+        async def scenario(flight: SitlFlight) -> None:
+            await asyncio.sleep(1.0)
+            await wait_until(lambda: bool(flight.service.report.refusals), 90.0, "a refusal")
+
+        flight = fly(sitl, scenario, config_changes={"vehicle": {"ready_timeout_s": 45.0}})
+    finally:
+        sitl.stop()
+    text = " ".join(flight.report.refusals)
+    print("refusal:", text)
+    assert "estimator accuracy too poor for the lane" in text
+    assert flight.report.setpoints_sent == 0
+
+
+@pytest.mark.parametrize("autopilot", AUTOPILOTS)
+@pytest.mark.parametrize("mode", ["feedback", "filter"])
+def test_hallway_five_targets(autopilot: str, mode: str, run_dir) -> None:  # type: ignore[no-untyped-def]
+    from companion.controller import CommandMode
+    from companion.service.config import ControlConfig, PlacementConfig, ServiceConfig
+    from companion.service.demo import run_demo
+    from sim.sitl import TruthSource, VisionBridge
+
+    sitl = start(autopilot, run_dir)
+    try:
+        cfg = ServiceConfig(control=ControlConfig(mode=CommandMode(mode)),
+                            placement=PlacementConfig(state_file=str(run_dir / "placement.json")))  # fmt: skip
+        if autopilot == "px4":
+            truth = TruthSource("px4-sih", sitl.truth_url)
+            url = "udpin://127.0.0.1:14540"
+            result = asyncio.run(run_demo(cfg, vehicle_url=url, timeout_s=300.0, truth=truth, vision=VisionBridge()))
+        else:
+            truth = TruthSource("ardupilot-sitl", sitl.truth_url)
+            result = asyncio.run(run_demo(cfg, vehicle_url="udpin://127.0.0.1:14740", timeout_s=300.0, truth=truth))
+    finally:
+        sitl.stop()
+    print(result.summary())
+    assert len(result.targets_reached) == result.targets_total == 5
+    assert result.min_clearance_estimate >= 0.0
+    assert result.min_clearance_truth >= 0.0
+    assert result.report.final_mode in HOLD[autopilot]
+
+
+# -------------------------------------------------------------------------- link
+@pytest.mark.parametrize("autopilot", AUTOPILOTS)
+@pytest.mark.parametrize("direction", ["both", "down", "up"])
+def test_link_cut_ends_holding_and_stays_put(autopilot: str, direction: str, run_dir) -> None:  # type: ignore[no-untyped-def]
+    sitl = start(autopilot, run_dir)
+
+    async def scenario(flight: SitlFlight) -> None:
+        await cruise(flight)
+        flight.mark("cut")
+        flight.relay.drop_down = direction in ("both", "down")
+        flight.relay.drop_up = direction in ("both", "up")
+        await asyncio.sleep(5.0)
+        flight.relay.drop_down = flight.relay.drop_up = False
+        flight.mark("restore")
+        await asyncio.sleep(6.0)  # the hand still pushes forward: nothing may move
+        flight.mark("end")
+
+    try:
+        flight = fly(sitl, scenario)
+    finally:
+        sitl.stop()
+    tl = timeline(sitl)
+    cut, restore, end = (flight.relay.to_boot(flight.marks[k]) for k in ("cut", "restore", "end"))
+    hold_mode = tl.first_mode_after(cut, HOLD[autopilot]) - cut
+    stopped = tl.stopped_after(cut, speed=0.2) - cut  # a hovering SIH wanders at up to 0.2 m/s
+    moved_after = tl.travel(restore + 0.5, end)
+    print(f"{autopilot} cut {direction}: hold mode +{hold_mode:.2f} s, stopped +{stopped:.2f} s, "
+          f"moved {moved_after:.2f} m after the link came back; modes {tl.modes}")  # fmt: skip
+    assert min(hold_mode, stopped) <= 1.5
+    assert math.isfinite(hold_mode)  # it holds in a hold mode by the end
+    assert moved_after < 0.6  # a hovering SIH wanders 0.2-0.4 m; the stale 0.6 m/s would be 3.6 m
+    assert tl.mode_at(end) in HOLD[autopilot]
+
+
+# ------------------------------------------------------------------ stalls, exits
+@pytest.mark.parametrize("autopilot", AUTOPILOTS)
+def test_frozen_servo_loop_stops_the_vehicle(autopilot: str, run_dir) -> None:  # type: ignore[no-untyped-def]
+    sitl = start(autopilot, run_dir)
+
+    async def scenario(flight: SitlFlight) -> None:
+        await cruise(flight)
+        device = flight.service.device
+        original = device.read
+
+        def hung_read(timeout: float | None = None):  # type: ignore[no-untyped-def]
+            device.read = original
+            time.sleep(2.0)  # the servo thread hangs in the driver
+            return original(timeout)
+
+        flight.mark("freeze")
+        device.read = hung_read
+        await asyncio.sleep(4.0)
+
+    try:
+        flight = fly(sitl, scenario)
+    finally:
+        sitl.stop()
+    tl = timeline(sitl)
+    freeze = flight.relay.to_boot(flight.marks["freeze"])
+    v0 = tl.max_speed(freeze - 0.5, freeze)
+    half = next((t for t, v in zip(tl.truth_t, tl.truth_speed, strict=True) if t >= freeze and v < 0.5 * v0), math.inf)
+    stopped = tl.stopped_after(freeze, speed=0.2) - freeze
+    print(f"{autopilot} frozen servo: {v0:.2f} m/s, half speed +{half - freeze:.2f} s, stopped +{stopped:.2f} s")
+    assert flight.report.stall_events >= 1
+    assert half - freeze <= 0.5 + (0.35 if autopilot == "ardupilot" else 0.2)  # + the loop's dead time
+    assert stopped <= 2.0
+
+
+@pytest.mark.parametrize("autopilot", AUTOPILOTS)
+@pytest.mark.parametrize("exit_by", ["stop", "exception", "link loss", "stuck loop"])
+def test_every_way_out_ends_holding(autopilot: str, exit_by: str, run_dir) -> None:  # type: ignore[no-untyped-def]
+    sitl = start(autopilot, run_dir)
+
+    async def scenario(flight: SitlFlight) -> None:
+        await cruise(flight)
+        flight.mark("exit")
+        if exit_by == "exception":
+            flight.service.controller.step = None  # type: ignore[assignment]  # the servo thread dies
+            await asyncio.sleep(5.0)
+        elif exit_by == "link loss":
+            flight.relay.drop_down = flight.relay.drop_up = True
+            await asyncio.sleep(2.0)
+        elif exit_by == "stuck loop":
+            time.sleep(1.5)  # the event loop itself blocks: the watchdog thread acts
+            await asyncio.sleep(3.0)
+
+    try:
+        flight = fly(sitl, scenario)
+    finally:
+        sitl.stop()
+    tl = timeline(sitl)
+    t_exit = flight.relay.to_boot(flight.marks["exit"])
+    hold = tl.first_mode_after(t_exit, HOLD[autopilot]) - t_exit
+    stopped = tl.stopped_after(t_exit, 0.2) - t_exit
+    print(f"{autopilot} exit by {exit_by}: hold mode +{hold:.2f} s, stopped +{stopped:.2f} s, "
+          f"exit code {flight.report.exit_code}; modes {tl.modes}")  # fmt: skip
+    assert hold <= 2.0 + (0.5 if exit_by == "stuck loop" else 0.0)
+    if exit_by == "exception":
+        assert flight.report.exit_code == 1
+
+
+@pytest.mark.parametrize("autopilot", AUTOPILOTS)
+def test_restart_in_flight_resumes_without_takeoff(autopilot: str, run_dir) -> None:  # type: ignore[no-untyped-def]
+    sitl = start(autopilot, run_dir)
+    state = run_dir / "placement.json"
+
+    async def first(flight: SitlFlight) -> None:
+        await cruise(flight, 2.0)
+        flight.hand.command()
+
+    async def second(flight: SitlFlight) -> None:
+        await until_flying(flight, 120.0)
+        flight.hand.command(forward_mps=0.5)
+        await asyncio.sleep(2.0)
+        flight.hand.command()
+        await asyncio.sleep(1.0)
+
+    try:
+        fly(sitl, first, state_file=state)
+        flight = fly(sitl, second, state_file=state)
+    finally:
+        sitl.stop()
+    texts = [text for _, _, text in flight.report.events]
+    print("\n".join(texts))
+    assert any("already airborne" in text for text in texts)
+    assert not any("took off" in text for text in texts)
+    assert flight.report.refusals == []
