@@ -180,9 +180,14 @@ class DisturbanceObserver:
     the drag off (b < 0: the vehicle lags the setpoint), and after a stop command it keeps
     pushing for a second or two (b > 0 along the old motion: measured on SIH, 0.1-0.2 m/s
     of creep after a zero setpoint). Predicted with b, and cancelled in the safe command
-    (v_sp - tau b), the CBF holds for the loop as it is, not as the model has it."""
+    (v_sp - tau b), the CBF holds for the loop as it is, not as the model has it.
 
-    def __init__(self, time_constant_s: float = 0.8, limit: float = 3.0) -> None:
+    The time constant must let it follow that integrator through a stop: on the emulator's
+    PX4 loop a filter-mode push at the north wall (1.2 m/s, 3 seeds) ended 0.05-0.11 m clear
+    without the observer, 0.11-0.18 m with 0.8 s, 0.16-0.21 m with 0.3 s (0.18-0.21 m with
+    0.15 s, noisier)."""
+
+    def __init__(self, time_constant_s: float = 0.3, limit: float = 3.0) -> None:
         if not (time_constant_s > 0.0 and limit > 0.0):
             raise ValueError("time_constant_s and limit must be > 0")
         self.time_constant_s = float(time_constant_s)

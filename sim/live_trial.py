@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.service.config import ControlConfig, ServiceConfig
+from companion.service.config import ControlConfig, ServiceConfig, VehicleConfig
 from drivers.sim import HandAction, PaperSprings, StylusState
 from sim.pilot import Observation, Pilot
 from sim.study import TrialSpec, _context
@@ -59,7 +59,8 @@ class _LivePilot:
 @dataclass
 class LiveTrial:
     """The live flight: emulator-side positions (m) at 50 Hz from the first non-zero
-    command, targets reached, crash, and the service's report."""
+    command to the last target (the whole record if it was not reached), targets
+    reached, crash, and the service's report."""
 
     positions: np.ndarray
     times: np.ndarray
@@ -133,10 +134,16 @@ def run_live_trial(spec: TrialSpec, *, timeout_s: float = 200.0) -> LiveTrial:
         def close(self) -> None:
             return None
 
+    from sim.vehicle import VehicleParams
+
+    ideal = VehicleParams()
     config = ServiceConfig(
         map=spec.map_name,
         control=ControlConfig(condition=spec.condition, auto_engage=True),
         params=spec.params,
+        # the service's velocity-loop model is the ideal emulator's (first order, no dead
+        # time), not PX4's identified one: the prediction must not invent a lag
+        vehicle=VehicleConfig(velocity_tau_s=ideal.vel_tau_xy, velocity_delay_s=0.0),
     )
     result = asyncio.run(
         run_demo(
@@ -159,7 +166,25 @@ def run_live_trial(spec: TrialSpec, *, timeout_s: float = 200.0) -> LiveTrial:
     moving = np.nonzero(speed_cmd > 1e-3)[0]
     start = int(moving[0]) if moving.size else 0
     positions = truth[start:, [cols["north"], cols["east"]]]
-    return LiveTrial(positions, truth[start:, cols["t"]], len(live.reached), result.crashed, result.report)
+    # the in-process trial ends over the last target; the live flight goes on braking and
+    # holding after it: compare the same stretch (the targets in order, as the display counts)
+    end = _last_target_index(positions, [(t.position, t.radius) for t in m.targets])
+    stop = len(positions) if end is None else end + 1
+    return LiveTrial(
+        positions[:stop], truth[start : start + stop, cols["t"]], len(live.reached), result.crashed, result.report
+    )
+
+
+def _last_target_index(positions: np.ndarray, targets: list[tuple[tuple[float, float], float]]) -> int | None:
+    """Index of the sample (m, map frame) at which the last of ``targets`` (centre m, radius m)
+    is reached, visiting them in order; None if the path does not reach them all."""
+    i = 0
+    for centre, radius in targets:
+        inside = np.nonzero(np.hypot(positions[i:, 0] - centre[0], positions[i:, 1] - centre[1]) <= radius)[0]
+        if not inside.size:
+            return None
+        i += int(inside[0])
+    return i
 
 
 def _path_length(p: np.ndarray) -> float:

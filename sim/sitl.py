@@ -191,6 +191,8 @@ class VisionBridge:
         self._thread: threading.Thread | None = None
         self._px4: Any = None
         self._origin: tuple[float, float, float] | None = None
+        self._origin_asked = 0
+        self._origin_last = -math.inf
         self._last_heartbeat = -math.inf
         rp, sv, sa = self.reported_sigma_m, sigma_mps, sigma_rad
         self._pose_cov = [math.nan] * 21
@@ -264,10 +266,19 @@ class VisionBridge:
             # position, and Hold (and arming in it) needs one. It must be set before the first
             # odometry: set later, PX4 keeps its global estimate and shifts the local frame
             # instead (measured: the local position 5,227 km off); altitude 0, where EKF2's
-            # vision height puts it (another altitude shifts local z by the difference: 489 m)
+            # vision height puts it (another altitude shifts local z by the difference: 489 m).
+            # Set it once per PX4 boot: a second bridge re-setting it would reset the EKF, so
+            # one bridge serves a whole SITL session.
+            if self._origin_asked >= 20:
+                self.error = "vision bridge: PX4 never confirmed the EKF origin (GPS_GLOBAL_ORIGIN)"
+                return
+            if now - self._origin_last < 0.25:
+                return
+            self._origin_last = now
+            self._origin_asked += 1
             px4.mav.set_gps_global_origin_send(1, round(lat * 1e7), round(lon * 1e7), 0, int(time.time() * 1e6))
             if px4.recv_match(type="GPS_GLOBAL_ORIGIN", blocking=True, timeout=0.2) is None:
-                return  # PX4 not listening yet: ask again with the next truth sample
+                return  # PX4 not listening yet: ask again
             self._origin = (lat, lon, alt)
         lat0, lon0, alt0 = self._origin
         noise = self._rng.normal

@@ -224,6 +224,10 @@ class Service:
     def device(self) -> Any:
         return self._device
 
+    def recent_setpoints(self) -> list[tuple[float, float, float]]:
+        """The setpoints sent over the last few seconds: (monotonic s, north, east m/s, local)."""
+        return list(self._sent)
+
     def vehicle_in_map(self) -> tuple[np.ndarray, float] | None:
         """The vehicle's reported position (m) and heading (rad) in the map frame, or None
         before the map is placed or a position has arrived (what a pilot's display shows)."""
@@ -460,7 +464,7 @@ class Service:
         slow_since = math.inf
         with contextlib.suppress(LinkError):
             while time.monotonic() - start < _BRAKE_S:
-                north = east = 0.0
+                north, east = self._stall_brake()
                 if servo is not None and servo.alive:
                     command = self.command_box.get()
                     if time.monotonic() - command.decided < self.config.safety.stall_s:
@@ -538,6 +542,22 @@ class Service:
             self._yaw_setpoint = self.vehicle_box.snapshot().yaw
         return math.degrees(self._yaw_setpoint)
 
+    def _stall_brake(self) -> tuple[float, float]:
+        """The setpoint (m/s, local) that stops the vehicle while the servo loop cannot decide:
+        v_sp = -v, the velocity fed back (it halves the loop's time constant, and its gain
+        below 1 keeps it stable for any dead time; against PX4's integrator, which keeps
+        pushing after cruise, a zero setpoint took twice as long on SIH), at most the
+        recovery speed; zero without fresh telemetry."""
+        snap = self.vehicle_box.snapshot()
+        if time.monotonic() - snap.received > self.config.safety.state_stale_s or not math.isfinite(snap.velocity[0]):
+            return 0.0, 0.0
+        north, east = -float(snap.velocity[0]), -float(snap.velocity[1])
+        speed = math.hypot(north, east)
+        limit = self.config.params.cbf.recovery_speed_mps
+        if speed > limit:
+            north, east = north * limit / speed, east * limit / speed
+        return north, east
+
     def _down_command(self) -> float:
         """Vertical velocity (m/s, down) that holds the flight altitude."""
         z = self.vehicle_box.snapshot().position[2]
@@ -579,7 +599,9 @@ class Service:
                 stalled = False
             if sending:
                 north = east = yaw_rate = 0.0
-                if not stalled and self.phase is FlightPhase.OFFBOARD:
+                if stalled and self.phase is FlightPhase.OFFBOARD:
+                    north, east = self._stall_brake()
+                elif self.phase is FlightPhase.OFFBOARD:
                     north, east, yaw_rate = command.north, command.east, command.yaw_rate
                 telemetry = self.vehicle_box.snapshot()
                 if not math.isfinite(self._yaw_setpoint):

@@ -60,6 +60,16 @@ def register(subparsers: Any) -> None:
     demo.add_argument("--timeout", type=float, default=240.0, help="give up after this many seconds")
     demo.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
     demo.set_defaults(func=_demo)
+    ident = subparsers.add_parser(
+        "identify", help="fly velocity steps in open space and identify the autopilot's velocity loop"
+    )
+    ident.add_argument("--vehicle", metavar="URL", help="the autopilot (MAVSDK URL); default: the built-in emulator")
+    ident.add_argument("--config", type=Path, help="optional TOML config to start from")
+    ident.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4", help="the emulator's flavour")
+    ident.add_argument("--out", type=Path, help="write the recording here (CSV)")
+    ident.add_argument("--csv", type=Path, help="fit this recording instead of flying")
+    ident.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
+    ident.set_defaults(func=_identify)
 
 
 def _logging(level: str) -> None:
@@ -165,3 +175,43 @@ def _demo(args: argparse.Namespace) -> int:
         print(f"telemetry           {stats.published} records, {stats.dropped} dropped; wrote {wrote}")
     ok = len(result.targets_reached) == result.targets_total and not result.crashed and not result.touched
     return 0 if ok and result.report.exit_code == 0 else 1
+
+
+def _identify(args: argparse.Namespace) -> int:
+    """``haptic-cbf identify``: see :mod:`companion.service.identify`."""
+    from companion.service.config import ServiceConfig, load_config
+    from companion.service.identify import IdentifyResult, fit_recording, read_recording, run_identify, write_recording
+
+    _logging(args.log_level)
+    if args.csv:
+        rows = read_recording(args.csv)
+        north, east = fit_recording(rows)
+        print(IdentifyResult(north, east, rows).summary())
+        return 0
+    config = load_config(args.config) if args.config else ServiceConfig()
+    emulator = None
+    url = args.vehicle
+    if url is None:
+        from companion.maps import load_map
+        from companion.service.demo import free_udp_port
+        from sim import Emulator, EmulatorConfig
+
+        port = free_udp_port()
+        url = f"udpin://127.0.0.1:{port}"
+        emulator = Emulator(EmulatorConfig(map=load_map("open_field"), autopilot=args.autopilot,
+                                           warmup_s=2.0 if args.autopilot == "ardupilot" else None),
+                            connect=[f"udp://127.0.0.1:{port}"])  # fmt: skip
+        emulator.start()
+        config = replace(config, vehicle=replace(config.vehicle, estimator_settle_s=1.0))
+        print(f"identifying the built-in {args.autopilot} emulator's velocity loop (about 1 min) ...", flush=True)
+    else:
+        print(f"identifying the velocity loop of the autopilot at {url}: it flies up to 8 m from here", flush=True)
+    try:
+        result = asyncio.run(run_identify(config, url=url))
+    finally:
+        if emulator is not None:
+            emulator.close()
+    if args.out:
+        write_recording(args.out, result.recording)
+    print(result.summary())
+    return 0

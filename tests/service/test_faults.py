@@ -90,7 +90,7 @@ def test_nan_sample_is_a_fault_never_a_command(hallway) -> None:
     assert np.all(np.isfinite(flight.truth()))
 
 
-def test_stalled_servo_loop_leads_to_zero_velocity_within_250_ms(hallway, tmp_path, monkeypatch) -> None:
+def test_stalled_servo_loop_brakes_the_vehicle_within_250_ms(hallway, tmp_path, monkeypatch) -> None:
     import socket
 
     sock_path = tmp_path / "notify.sock"
@@ -128,9 +128,16 @@ def test_stalled_servo_loop_leads_to_zero_velocity_within_250_ms(hallway, tmp_pa
     finally:
         notify.close()
     assert flight.report is not None
-    speeds = setpoint_speed(flight, marks["hang"])
-    # 0.25 s after the loop hung, every setpoint the emulator received is zero, until it recovers
-    assert np.all(speeds[int(0.25 / SETPOINT_DT) : int(0.9 / SETPOINT_DT)] < 1e-6), speeds[:50]
+    delay = flight.emulator.vehicle.params.vel_delay_s
+    t = flight.column("t")
+    after = (t >= marks["hang"] + delay + 0.25) & (t <= marks["hang"] + delay + 0.9)
+    sp_north = flight.column("sp_v_north")[after]
+    # 0.25 s after the loop hung, every setpoint the emulator received brakes (v_sp = -v):
+    # none goes on north at the operator's 1 m/s, none faster than the recovery speed
+    assert np.all(sp_north <= 0.05), sp_north[:50]
+    assert np.all(setpoint_speed(flight, marks["hang"] + 0.25)[: int(0.65 / SETPOINT_DT)] <= 0.5 + 1e-6)
+    speed = np.hypot(flight.column("v_north"), flight.column("v_east"))
+    assert speed[(t >= marks["hang"] + 0.9) & (t <= marks["hang"] + 1.0)].max() < 0.5  # from 1 m/s
     assert flight.report.stall_events >= 1
     # the watchdog is pinged by the loop itself: no WATCHDOG=1 during the hang
     during = [p for p in pings if marks["hang_wall"] + 0.05 < p < marks["hang_wall"] + 0.95]

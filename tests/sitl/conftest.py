@@ -79,6 +79,21 @@ class Sitl:
     process: subprocess.Popen[bytes] | None = None
     truth_url: str = ""
     vision: bool = False
+    #: the simulator's truth for the whole session (and PX4's vision bridge fed from it: one
+    #: bridge per PX4 boot, since it sets the EKF origin), None where a test brings its own
+    truth: Any = None
+    bridge: Any = None
+
+    def start_truth(self) -> None:
+        from sim.sitl import TruthRecorder, TruthSource, VisionBridge
+
+        kind = "px4-sih" if self.kind == "px4" else "ardupilot-sitl"
+        self.truth = TruthRecorder(TruthSource(kind, self.truth_url))
+        if self.vision:
+            self.bridge = VisionBridge()
+            self.bridge.open()
+            self.truth.forward = self.bridge.handle
+        self.truth.start()
 
     def log_file(self) -> Path | None:
         pattern = "log/*/*.ulg" if self.kind == "px4" else "logs/*.BIN"
@@ -86,6 +101,10 @@ class Sitl:
         return files[-1] if files else None
 
     def stop(self) -> None:
+        if self.truth is not None:
+            self.truth.stop()
+        if self.bridge is not None:
+            self.bridge.close()
         if self.kind == "px4":
             subprocess.run(
                 [str(RECIPES / "px4-sih/run.sh"), "--stop", str(self.run_dir)], capture_output=True, timeout=30
@@ -98,17 +117,21 @@ class Sitl:
                 self.process.kill()
 
 
-def start_px4(run_dir: Path, *, vision: bool) -> Sitl:
+def start_px4(run_dir: Path, *, vision: bool, truth: bool = True) -> Sitl:
+    """A fresh PX4 SIH (on external vision: ``vision``), and its truth reader (``truth``)."""
     from sim.sitl import VISION_PARAMS
 
     env = dict(os.environ, PX4_DIR=PX4_DIR, RUN_DIR=str(run_dir))
     if vision:
         env.update({f"PX4_PARAM_{k}": str(v) for k, v in VISION_PARAMS.items()})
     subprocess.run([str(RECIPES / "px4-sih/run.sh"), "--bg"], env=env, check=True, capture_output=True, timeout=90)
-    return Sitl("px4", 14540, run_dir, truth_url="udpin:127.0.0.1:19410", vision=vision)
+    sitl = Sitl("px4", 14540, run_dir, truth_url="udpin:127.0.0.1:19410", vision=vision)
+    if truth:
+        sitl.start_truth()
+    return sitl
 
 
-def start_ardupilot(run_dir: Path) -> Sitl:
+def start_ardupilot(run_dir: Path, *, truth: bool = True) -> Sitl:
     log = (run_dir / "sitl.log").open("wb")
     process = subprocess.Popen(
         [str(RECIPES / "ardupilot-sitl/run.sh"), "--bin", ARDUCOPTER_BIN, "--udp", "127.0.0.1:14750",
@@ -116,6 +139,8 @@ def start_ardupilot(run_dir: Path) -> Sitl:
         stdout=log, stderr=subprocess.STDOUT,
     )  # fmt: skip
     sitl = Sitl("ardupilot", 14740, run_dir / "sitl", process, truth_url="udpin:127.0.0.1:14750")
+    if truth:
+        sitl.start_truth()
     return sitl
 
 
@@ -197,18 +222,11 @@ def fly(
     from companion.service.app import Service
     from companion.service.config import ControlConfig, PlacementConfig, SafetyConfig, ServiceConfig, VehicleConfig
     from drivers import create_device
-    from sim.sitl import TruthRecorder, TruthSource, VisionBridge
 
     async def main() -> SitlFlight:
         service_port = free_port()
         relay = UdpRelay(sitl.vehicle_port, service_port)
-        truth = TruthRecorder(TruthSource("px4-sih" if sitl.kind == "px4" else "ardupilot-sitl", sitl.truth_url))
-        vision = None
-        if sitl.vision:
-            vision = VisionBridge()
-            vision.open()
-            truth.forward = vision.handle
-        truth.start()
+        truth = sitl.truth
         hand = Hand()
         m = load_map("paper_hallway")
         cfg = ServiceConfig(
@@ -232,9 +250,6 @@ def fly(
                 stop.set()
             flight.report = await asyncio.wait_for(task, 60.0)
             device.close()
-            truth.stop()
-            if vision is not None:
-                vision.close()
             await asyncio.sleep(1.0)  # the autopilot logs the last mode change
             relay.close()
         return flight

@@ -25,8 +25,8 @@ from conftest import (
 HOLD = {"px4": {"HOLD"}, "ardupilot": {"BRAKE", "LOITER"}}
 
 
-def start(kind: str, run_dir, vision: bool = True):  # type: ignore[no-untyped-def]
-    return start_px4(run_dir, vision=vision) if kind == "px4" else start_ardupilot(run_dir)
+def start(kind: str, run_dir, vision: bool = True, truth: bool = True):  # type: ignore[no-untyped-def]
+    return start_px4(run_dir, vision=vision, truth=truth) if kind == "px4" else start_ardupilot(run_dir, truth=truth)
 
 
 AUTOPILOTS = [pytest.param("px4", marks=needs_px4), pytest.param("ardupilot", marks=needs_ardupilot)]
@@ -66,7 +66,7 @@ def test_hallway_five_targets(autopilot: str, mode: str, run_dir) -> None:  # ty
     from companion.service.demo import run_demo
     from sim.sitl import TruthSource, VisionBridge
 
-    sitl = start(autopilot, run_dir)
+    sitl = start(autopilot, run_dir, truth=False)  # the demo reads the truth itself
     try:
         cfg = ServiceConfig(control=ControlConfig(mode=CommandMode(mode)),
                             placement=PlacementConfig(state_file=str(run_dir / "placement.json")))  # fmt: skip
@@ -182,7 +182,11 @@ def test_every_way_out_ends_holding(autopilot: str, exit_by: str, run_dir) -> No
     stopped = tl.stopped_after(t_exit, 0.2) - t_exit
     print(f"{autopilot} exit by {exit_by}: hold mode +{hold:.2f} s, stopped +{stopped:.2f} s, "
           f"exit code {flight.report.exit_code}; modes {tl.modes}")  # fmt: skip
-    assert hold <= 2.0 + (0.5 if exit_by == "stuck loop" else 0.0)
+    if autopilot == "ardupilot" and exit_by == "link loss":
+        # nothing can reach it: its own GUID_TIMEOUT (set to 0.5 s) stops it, in GUIDED
+        assert stopped <= 2.0
+    else:
+        assert hold <= 2.0 + (0.5 if exit_by == "stuck loop" else 0.0)
     if exit_by == "exception":
         assert flight.report.exit_code == 1
 

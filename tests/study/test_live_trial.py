@@ -1,9 +1,11 @@
 """The in-process study and the live system (emulator + service over MAVLink) agree.
 
 Same subject, condition and seed: the pilot model, its noise and the control law are the
-same; the live path adds MAVSDK, UDP, 50 Hz setpoints and telemetry latency. Stated
-tolerance: the two paths lie within 0.1 m of each other on average and 1 m at worst,
-and reach the same targets. (Seen here: 0.01 m mean, 0.64 m max at the hallway's turns.)
+same; the live path adds MAVSDK, UDP, 50 Hz setpoints and telemetry latency. Both
+paths run from the first command to the last target (the live flight brakes on after it).
+Stated tolerance: the two paths lie within 0.05 m of each other on average and 0.5 m at
+worst, and reach the same targets. (Seen here: 0.007 m mean, 0.03 m max; before the
+paths were cut at the last target, the live one's braking past it read as 0.9-1.03 m.)
 """
 
 from __future__ import annotations
@@ -23,6 +25,6 @@ def test_live_trial_follows_the_in_process_path() -> None:
     assert in_process.row["outcome"] == "success"
     assert live.reached == in_process.row["targets_reached"] == 5
     assert not live.crashed
-    assert comparison.mean_m < 0.1
-    assert comparison.max_m < 1.0
+    assert comparison.mean_m < 0.05
+    assert comparison.max_m < 0.5
     assert abs(comparison.length_live_m - comparison.length_in_process_m) < 0.1 * comparison.length_in_process_m
