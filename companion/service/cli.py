@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import faulthandler
 import logging
 import signal
 import sys
@@ -90,6 +91,8 @@ def _run(args: argparse.Namespace) -> int:
     from companion.service.config import load_config
 
     _logging(args.log_level)
+    if hasattr(signal, "SIGQUIT"):  # `kill -QUIT`: every thread's stack on stderr, and carry on
+        faulthandler.register(signal.SIGQUIT, all_threads=True, chain=False)
     config = load_config(args.config)
     if args.engage:
         config = replace(config, control=replace(config.control, auto_engage=True))

@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -53,17 +54,22 @@ backend = "sim"
         [sys.executable, "-m", "companion.cli", "run", "--config", str(config), "--log-level", "info"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env, text=True,
     )  # fmt: skip
+    lines: list[str] = []
+    assert proc.stdout is not None
+    reader = threading.Thread(target=lambda: lines.extend(proc.stdout), daemon=True)  # type: ignore[arg-type]
+    reader.start()
     try:
         deadline = time.monotonic() + 60.0
         mode = ""
         while time.monotonic() < deadline:
             with emulator.lock:
                 mode = emulator.autopilot.mode_name
-            if mode == FLYING[autopilot]:
+            # an airborne ArduPilot boots in GUIDED: the service's own word says it has the vehicle
+            if mode == FLYING[autopilot] and any("the operator flies" in line for line in lines):
                 break
-            assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
+            assert proc.poll() is None, "".join(lines)
             time.sleep(0.1)
-        assert mode == FLYING[autopilot], "the service never took the vehicle into offboard"
+        assert mode == FLYING[autopilot], "the service never took the vehicle into offboard:\n" + "".join(lines)
         time.sleep(1.0)
         sent = time.monotonic()
         proc.send_signal(sig)
@@ -73,9 +79,17 @@ backend = "sim"
                 if emulator.autopilot.mode_name in HOLDING[autopilot]:
                     held_after = time.monotonic() - sent
             time.sleep(0.01)
-        code = proc.wait(timeout=10.0)
+        try:
+            code = proc.wait(timeout=10.0)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGQUIT)  # the service dumps every thread's stack
+            time.sleep(1.0)
+            proc.kill()
+            reader.join(2.0)
+            pytest.fail("the service did not exit within 10 s of the signal:\n" + "".join(lines))
         took = time.monotonic() - sent
-        output = proc.stdout.read() if proc.stdout else ""
+        reader.join(5.0)
+        output = "".join(lines)
         with emulator.lock:
             mode_after = emulator.autopilot.mode_name
     finally:
