@@ -130,11 +130,14 @@ class UdpRelay:
                 self.vehicle_side.sendto(data, self.vehicle)
 
     def to_boot(self, t_monotonic: float) -> float:
-        """Monotonic time (s) as the autopilot's boot time (s)."""
-        near = [offset for t, offset in self._clock if abs(t - t_monotonic) <= 2.0]
-        if not near:
-            raise ValueError("no ATTITUDE from the autopilot near that time: cannot map the clocks")
-        return t_monotonic - min(near)
+        """Monotonic time (s) as the autopilot's boot time (s): the smallest offset (the
+        least delayed ATTITUDE) within 0.25 s of it. A SITL's clock can fall behind the
+        host's under load (PX4 SIH lost 0.6 s in 40 s here), so only nearby samples count."""
+        for window in (0.25, 2.0):
+            near = [offset for t, offset in self._clock if abs(t - t_monotonic) <= window]
+            if near:
+                return t_monotonic - min(near)
+        raise ValueError("no ATTITUDE from the autopilot near that time: cannot map the clocks")
 
     def close(self) -> None:
         self._stop.set()

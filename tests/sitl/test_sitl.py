@@ -32,6 +32,13 @@ def start(kind: str, run_dir, vision: bool = True, truth: bool = True):  # type:
 AUTOPILOTS = [pytest.param("px4", marks=needs_px4), pytest.param("ardupilot", marks=needs_ardupilot)]
 
 
+def show_events(flight: SitlFlight) -> None:
+    """The service's events (shown with -s; they explain a failure)."""
+    assert flight.report is not None
+    for t, level, text in flight.report.events:
+        print(f"  {t:8.2f} {level:7s} {text}")
+
+
 async def cruise(flight: SitlFlight, seconds: float = 3.0, speed: float = 0.6) -> None:
     """Fly north up the hallway's first lane."""
     await until_flying(flight)
@@ -112,6 +119,8 @@ def test_link_cut_ends_holding_and_stays_put(autopilot: str, direction: str, run
     hold_mode = tl.first_mode_after(cut, HOLD[autopilot]) - cut
     stopped = tl.stopped_after(cut, speed=0.2) - cut  # a hovering SIH wanders at up to 0.2 m/s
     moved_after = tl.travel(restore + 0.5, end)
+    show_events(flight)
+    print(f"boot times: cut {cut:.3f}, restore {restore:.3f}, end {end:.3f}")
     print(f"{autopilot} cut {direction}: hold mode +{hold_mode:.2f} s, stopped +{stopped:.2f} s, "
           f"moved {moved_after:.2f} m after the link came back; modes {tl.modes}")  # fmt: skip
     assert min(hold_mode, stopped) <= 1.5
@@ -148,6 +157,7 @@ def test_frozen_servo_loop_stops_the_vehicle(autopilot: str, run_dir) -> None:  
     v0 = tl.max_speed(freeze - 0.5, freeze)
     half = next((t for t, v in zip(tl.truth_t, tl.truth_speed, strict=True) if t >= freeze and v < 0.5 * v0), math.inf)
     stopped = tl.stopped_after(freeze, speed=0.2) - freeze
+    show_events(flight)
     print(f"{autopilot} frozen servo: {v0:.2f} m/s, half speed +{half - freeze:.2f} s, stopped +{stopped:.2f} s")
     assert flight.report.stall_events >= 1
     assert half - freeze <= 0.5 + (0.35 if autopilot == "ardupilot" else 0.2)  # + the loop's dead time
@@ -180,6 +190,7 @@ def test_every_way_out_ends_holding(autopilot: str, exit_by: str, run_dir) -> No
     t_exit = flight.relay.to_boot(flight.marks["exit"])
     hold = tl.first_mode_after(t_exit, HOLD[autopilot]) - t_exit
     stopped = tl.stopped_after(t_exit, 0.2) - t_exit
+    show_events(flight)
     print(f"{autopilot} exit by {exit_by}: hold mode +{hold:.2f} s, stopped +{stopped:.2f} s, "
           f"exit code {flight.report.exit_code}; modes {tl.modes}")  # fmt: skip
     if autopilot == "ardupilot" and exit_by == "link loss":
