@@ -30,6 +30,7 @@ from companion.feedback import Condition, Force, PRFField, cbf_force, no_force
 from companion.geometry import MapGeometry
 from companion.maps import Map
 from companion.params import CoreParams
+from companion.passivity import PortPassivity, coupling_force, latency_gain
 from companion.teleop import (
     reference_acceleration,
     safe_velocity,
@@ -83,6 +84,8 @@ class ControlOutput:
     filter: FilterResult
     in_dead_zone: bool
     filter_fault: bool  #: the QP could not certify a safe command (relaxed or fallback)
+    port_energy_j: float = 0.0  #: the passivity observer's E (J; <= 0 is passive)
+    pc_damping: float = 0.0  #: the passivity controller's damping this tick (N s/m)
 
 
 class TeleopController:
@@ -105,7 +108,12 @@ class TeleopController:
         self.response = response
         self.filter = CBFFilter(map, self.params)
         radius = self.params.vehicle_radius_m or map.vehicle_radius_m
-        self.prf = PRFField(MapGeometry.from_map(map), radius, self.params.force)
+        fp = self.params.force
+        self.prf = PRFField(MapGeometry.from_map(map), radius, fp)
+        #: the device port's passivity observer and controller (see :meth:`step`)
+        self.port = PortPassivity(max_damping=fp.pc_max_damping, reservoir_j=fp.pc_reservoir_j, enabled=fp.passivity)
+        #: N/m of stylus travel: what the CBF force law renders near a binding barrier
+        self.cbf_stiffness = fp.k_f / (self.params.teleop.horizon_s * self.params.teleop.gain_m_per_mps)
 
     def warm_up(self) -> None:
         """Compile the numba kernels and set up solvers now (seconds on a fresh install),
@@ -119,9 +127,25 @@ class TeleopController:
         self.prf.force(start, np.zeros(2))
 
     def step(
-        self, stylus_device: np.ndarray, ccw_pressed: bool, cw_pressed: bool, vehicle: VehicleSample
+        self,
+        stylus_device: np.ndarray,
+        ccw_pressed: bool,
+        cw_pressed: bool,
+        vehicle: VehicleSample,
+        *,
+        stylus_velocity: tuple[float, float, float] | None = None,
+        period_s: float | None = None,
+        applied_force: tuple[float, float, float] | None = None,
+        max_force_step: float | None = None,
     ) -> ControlOutput:
-        """One tick: stylus (m, device frame) and buttons, vehicle state -> commands and force."""
+        """One tick: stylus (m, device frame) and buttons, vehicle state -> commands and force.
+
+        With the stylus velocity (m/s, device frame) and the tick's period (s), the force is
+        rendered for the device port (:mod:`companion.passivity`): the CBF force scaled for
+        the device latency and given its coupling damper, then the passivity controller;
+        ``applied_force`` (N) is what the device put on its motors over the last period (its
+        report; None: what this returned); ``max_force_step`` (N): the device's slew limit per
+        period. Without them, the bare force law (the paper)."""
         p = self.params
         command = stylus_to_velocity(stylus_device, vehicle.yaw, p.teleop)
         v = vehicle.velocity
@@ -155,10 +179,15 @@ class TeleopController:
                 limit = p.cbf.recovery_speed_mps
                 if speed > limit:
                     setpoint = setpoint * (limit / speed)
+        force_device = world_force_to_device(force.vector, vehicle.yaw)
+        if stylus_velocity is not None and period_s is not None:
+            force_device = self._render(force_device, stylus_velocity, period_s, applied_force, max_force_step)
         return ControlOutput(
             velocity_setpoint=setpoint,
             yaw_rate=yaw_rate_command(ccw_pressed, cw_pressed, p.teleop),
-            force_device=world_force_to_device(force.vector, vehicle.yaw),
+            force_device=force_device,
+            port_energy_j=self.port.energy_j,
+            pc_damping=self.port.alpha,
             force=force,
             v_command=command.velocity,
             u_ref=u_ref,
@@ -168,6 +197,29 @@ class TeleopController:
             filter_fault=fault,
         )
 
+
+    def _render(
+        self,
+        force_device: np.ndarray,
+        velocity: tuple[float, float, float],
+        period_s: float,
+        applied: tuple[float, float, float] | None,
+        max_step: float | None = None,
+    ) -> np.ndarray:
+        """The device-port force (N): latency scaling and coupling damper for the CBF force,
+        then the passivity controller for any force."""
+        fp = self.params.force
+        f = (float(force_device[0]), float(force_device[1]), float(force_device[2]))
+        if self.condition is Condition.CBF and self.mode is not CommandMode.FILTER:
+            k = latency_gain(self.cbf_stiffness, fp.coupling_damping, fp.device_latency_s, period_s)
+            f = coupling_force((f[0] * k, f[1] * k, f[2] * k), velocity, fp.coupling_damping)
+        if fp.passivity:
+            f = self.port.step(f, velocity, period_s, applied, max_step)
+        return np.array(f)
+
+    def reset_port(self) -> None:
+        """At engagement: the port starts from rest (the observer's energy is zeroed)."""
+        self.port.reset()
 
     def stop_command(self, vehicle: VehicleSample) -> np.ndarray:
         """The horizontal velocity setpoint (m/s, map frame) that brings the vehicle to a stop

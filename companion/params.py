@@ -82,6 +82,18 @@ class ForceParams:
     - ``prf_d0_m`` (m): PRF boundary width d0 (paper: 0.5 m).
     - ``prf_max_decel`` (m/s^2): deceleration that sizes the PRF critical region.
     - ``prf_k`` (N) or None: K_PRF; None maps risk 1 to ``max_force_n`` (the paper).
+    - ``coupling_damping`` (N s/m): a damper along the CBF force while it acts (Colgate's
+      virtual coupling): the 150 N/m spring alone leaves a light grip ringing for a
+      second, and behind device latency it buzzes. Fades in over the first 0.2 N so that
+      free motion feels no viscosity. 0 turns it off (the paper's law).
+    - ``device_latency_s`` (s): pure delay from the servo's force to the motors (the
+      Touch on USB about 1 ms; a CAN device or a remote link more). The CBF force's
+      stiffness k is scaled so that k (latency + period/2) <= coupling_damping: a spring
+      behind a delay T acts as a negative damping of up to k T, which the coupling's
+      damping must outweigh (:func:`companion.passivity.latency_gain`).
+    - ``passivity`` (bool): the time-domain passivity observer and controller on the
+      device port (:mod:`companion.passivity`); ``pc_max_damping`` (N s/m) caps its
+      damping, ``pc_reservoir_j`` (J) bounds the energy it may count as stored.
     """
 
     k_f: float = 1.5
@@ -89,6 +101,11 @@ class ForceParams:
     prf_d0_m: float = 0.5
     prf_max_decel: float = 3.0
     prf_k: float | None = None
+    coupling_damping: float = 2.0
+    device_latency_s: float = 0.001
+    passivity: bool = True
+    pc_max_damping: float = 5.0
+    pc_reservoir_j: float = 0.05
 
     def __post_init__(self) -> None:
         _check("force", "k_f", self.k_f, allow_zero=True)
@@ -97,6 +114,14 @@ class ForceParams:
         _check("force", "prf_max_decel", self.prf_max_decel)
         if self.prf_k is not None:
             _check("force", "prf_k", self.prf_k, allow_zero=True)
+        _check("force", "coupling_damping", self.coupling_damping, allow_zero=True)
+        _check("force", "device_latency_s", self.device_latency_s, allow_zero=True)
+        if self.device_latency_s > 0.5:
+            raise ConfigError(f"force.device_latency_s: must be <= 0.5 s, got {self.device_latency_s!r}")
+        if not isinstance(self.passivity, bool):
+            raise ConfigError(f"force.passivity: must be true or false, got {self.passivity!r}")
+        _check("force", "pc_max_damping", self.pc_max_damping, allow_zero=True)
+        _check("force", "pc_reservoir_j", self.pc_reservoir_j, allow_zero=True)
 
     @property
     def prf_gain(self) -> float:

@@ -18,6 +18,16 @@ Force safety, applied in this order to every command of every backend:
    commanded force stayed below ``small_force`` (0.2 N) for ``small_force_cycles`` commands
    (as CHAI3D does), then scales from 0 to 1 over ``ramp_time``;
 4. rate-of-change (impulse) limit ``max_force_rate`` (N/s) on the output vector;
+   during ramp-in the ramp itself bounds the change;
+4b. continuous-force budget: a motor-heating model, as OpenHaptics keeps one (it reports
+   HD_NOMINAL_MAX_CONTINUOUS_FORCE, 0.88 N on a Touch against its 3.3 N peak, and a
+   modelled motor temperature). Heat h (N^2) is |F|^2 averaged with time constant
+   ``thermal_time_s``; its root sqrt(h) is the output's running RMS. The limit is the
+   peak while sqrt(h) <= ``budget_knee`` * F_c, falls linearly to F_c as sqrt(h) reaches
+   F_c, and stays there: F_c = ``continuous_force`` (None: the device's
+   ``max_continuous_force``). Since h moves towards |F|^2 <= F_c^2 whenever it is at the
+   budget, sqrt(h) <= F_c always: short peaks up to the maximum, a sustained push at most
+   the continuous force;
 5. watchdog: when no command arrived for ``watchdog_timeout`` the driver writes zero (checked
    on every ``read``); backends with a device-side watchdog (``Capabilities.device_watchdog``)
    also zero it in the device when the host goes silent.
@@ -136,7 +146,9 @@ class ForceSafetyConfig:
 
     ``max_force`` N (None: the device's; a higher value than the device's is capped to it);
     ``max_force_rate`` N/s; ``small_force`` N and ``small_force_cycles`` for the ramp-in gate;
-    ``ramp_time`` s (0 disables the ramp, not the small-force gate); ``watchdog_timeout`` s.
+    ``ramp_time`` s (0 disables the ramp, not the small-force gate); ``watchdog_timeout`` s;
+    ``continuous_force`` N (None: the device's), ``thermal_time_s`` s and ``budget_knee``
+    (fraction of the continuous force where the limit starts to fall) for the budget.
     """
 
     max_force: float | None = None
@@ -145,6 +157,9 @@ class ForceSafetyConfig:
     small_force_cycles: int = 5
     ramp_time: float = 1.0
     watchdog_timeout: float = 0.05
+    continuous_force: float | None = None
+    thermal_time_s: float = 10.0
+    budget_knee: float = 0.8
 
     def __post_init__(self) -> None:
         checks: list[tuple[str, bool]] = [
@@ -154,6 +169,9 @@ class ForceSafetyConfig:
             ("small_force_cycles", self.small_force_cycles >= 1),
             ("ramp_time", 0.0 <= self.ramp_time < math.inf),
             ("watchdog_timeout", 0.0 < self.watchdog_timeout < math.inf),
+            ("continuous_force", self.continuous_force is None or (0.0 < self.continuous_force < math.inf)),
+            ("thermal_time_s", 0.0 < self.thermal_time_s < math.inf),
+            ("budget_knee", 0.0 < self.budget_knee < 1.0),
         ]
         for key, ok in checks:
             if not ok:
@@ -211,17 +229,43 @@ class ForceSafety:
 
     config: ForceSafetyConfig
     device_max_force: float
+    device_continuous_force: float | None = None
     phase: Phase = "waiting"
     output: Vec3 = ZERO
     last_saturated: bool = False
     last_rate_limited: bool = False
+    heat: float = 0.0  #: N^2: the output's |F|^2 averaged over thermal_time_s
+    budget_limited: int = 0  #: commands the continuous-force budget cut
     _quiet: int = 0
     _ramp_start: float = 0.0
     _last_time: float | None = None
 
+    @property
+    def continuous_force(self) -> float:
+        """F_c (N): the configured continuous force, else the device's, else unbounded."""
+        fc = self.config.continuous_force if self.config.continuous_force is not None else self.device_continuous_force
+        return math.inf if fc is None else fc
+
+    @property
+    def rms_force(self) -> float:
+        """The output's running RMS (N) over ``thermal_time_s``."""
+        return math.sqrt(self.heat)
+
+    def budget_limit(self) -> float:
+        """The continuous-force budget's limit now (N; see the module docstring, 4b)."""
+        fc = self.continuous_force
+        if not math.isfinite(fc):
+            return math.inf
+        knee = self.config.budget_knee * fc
+        rms = self.rms_force
+        if rms <= knee:
+            return self.device_max_force
+        share = min(1.0, (rms - knee) / (fc - knee))
+        return max(fc, self.device_max_force - (self.device_max_force - fc) * share)
+
     def limit(self, derated: float | None) -> float:
         """The current saturation limit, N."""
-        lim = self.device_max_force
+        lim = min(self.device_max_force, self.budget_limit())
         if self.config.max_force is not None:
             lim = min(lim, self.config.max_force)
         if derated is not None:
@@ -238,8 +282,18 @@ class ForceSafety:
     def filter(self, command: Vec3, now: float, derated: float | None = None) -> Vec3:
         """Return the force to write for a validated, finite ``command`` (N)."""
         cfg = self.config
+        dt = 0.0 if self._last_time is None else min(max(now - self._last_time, 0.0), 0.1)
+        heating = 1.0 - math.exp(-dt / cfg.thermal_time_s)
         lim = self.limit(derated)
+        fc = self.continuous_force
+        budget_bound = lim < self.device_max_force and lim == self.budget_limit()
+        if heating > 0.0 and math.isfinite(fc):
+            # never heat past the budget within this step, whatever its length
+            hard = math.sqrt(max(0.0, self.heat + (fc * fc - self.heat) / heating))
+            if hard < lim:
+                lim, budget_bound = hard, True
         mag = _norm(command)
+        requested = mag
         target = command
         self.last_saturated = mag > lim
         if self.last_saturated:
@@ -258,7 +312,6 @@ class ForceSafety:
                 self.phase = "engaged"
             target = (target[0] * scale, target[1] * scale, target[2] * scale)
         last = self.output
-        dt = 0.0 if self._last_time is None else min(max(now - self._last_time, 0.0), 0.1)
         self._last_time = now
         delta = (target[0] - last[0], target[1] - last[1], target[2] - last[2])
         step = _norm(delta)
@@ -273,7 +326,12 @@ class ForceSafety:
         if out_mag > lim:
             s = lim / out_mag
             out = (out[0] * s, out[1] * s, out[2] * s)
+            out_mag = lim
+        if requested > lim and budget_bound:
+            self.budget_limited += 1
         self.output = out
+        # the motors heat: h moves towards |F|^2 (exact for a force held over dt)
+        self.heat += (out_mag * out_mag - self.heat) * heating
         return out
 
 
@@ -380,6 +438,13 @@ class HapticDevice(abc.ABC):
         if self._caps is None:
             raise DeviceStateError(f"{self.backend}: capabilities unknown before open()")
         return self._caps
+
+    @property
+    def force_budget(self) -> tuple[float, float]:
+        """The continuous-force budget now: (running RMS of the output, its bound F_c), N."""
+        if self._safety is None:
+            return 0.0, math.inf
+        return self._safety.rms_force, self._safety.continuous_force
 
     @property
     def stats(self) -> DriverStats:
@@ -547,7 +612,7 @@ class HapticDevice(abc.ABC):
             self._close_internal()
             raise
         self._caps = caps
-        self._safety = ForceSafety(self.safety_config, caps.max_force)
+        self._safety = ForceSafety(self.safety_config, caps.max_force, caps.max_continuous_force)
         self._safety.rearm(self._clock())
         self._connected = True
         self._last_command_time = None

@@ -219,6 +219,21 @@ def write_report(
                 lines.append(f"| {c} | {e['mean_force_n']:.3g} | {e['max_force_n']:.3g} | {e['lapses']:.3g} | "
                              f"{e['contact_events']:.3g} |")  # fmt: skip
         lines.append("")
+    if {"max_port_energy_mj", "max_rms_force_n", "continuous_force_n"} <= set(df.columns):
+        energy = df.groupby("condition")["max_port_energy_mj"].max()
+        rms = df.groupby("condition")["max_rms_force_n"].max()
+        bound = float(df["continuous_force_n"].min())
+        lines += ["## Device port (every trial)", "",
+                  "The passivity observer's largest energy into the hand, E (<= 0 is passive), and the",
+                  "largest running RMS of the device force against its continuous-force budget.", "",
+                  "| condition | max E (mJ) | passive in every trial | max RMS force (N) | budget (N) | held |",
+                  "|---|---|---|---|---|---|"]  # fmt: skip
+        for c in conds:
+            if c in energy.index:
+                e_max, r_max = float(energy.loc[c]), float(rms.loc[c])
+                lines.append(f"| {c} | {e_max:+.3g} | {'yes' if e_max <= 1e-6 else 'no'} | {r_max:.3g} | {bound:.3g} | "
+                             f"{'yes' if r_max <= bound + 1e-9 else 'no'} |")  # fmt: skip
+        lines.append("")
     for heading, body in extra_sections:
         lines += [f"## {heading}", "", body.strip(), ""]
     notes = list(analysis.notes)

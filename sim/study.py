@@ -251,6 +251,12 @@ def run_trial(spec: TrialSpec) -> TrialResult:
     force_max = 0.0
     force_ticks = 0
     zero3 = (0.0, 0.0, 0.0)
+    servo_dt = 1.0 / spec.servo_hz
+    max_force_step = device.safety_config.max_force_rate * servo_dt  # N per servo period
+    was_engaged = False
+    port_energy = -math.inf  # the passivity observer's largest E while engaged (J)
+    rms_force = 0.0  # the largest running RMS of the device's force (N)
+    continuous_force = math.inf  # its bound (N)
     max_ticks = math.ceil((spec.max_trial_s + 30.0) * spec.servo_hz)
     with device:
         ds = device.read()
@@ -258,8 +264,17 @@ def run_trial(spec: TrialSpec) -> TrialResult:
             pos = np.array((vehicle.n, vehicle.e))
             vel = np.array((vehicle.vn, vehicle.ve))
             out = controller.step(np.asarray(ds.position), bool(ds.buttons & 1), bool(ds.buttons & 2),
-                                  VehicleSample(pos, vel, vehicle.yaw))  # fmt: skip
+                                  VehicleSample(pos, vel, vehicle.yaw), stylus_velocity=ds.velocity,
+                                  period_s=servo_dt, applied_force=ds.force,
+                                  max_force_step=max_force_step)  # fmt: skip
             engaged = engagement.update(None, out.in_dead_zone)
+            if engaged and not was_engaged:
+                controller.reset_port()
+            elif engaged:
+                port_energy = max(port_energy, out.port_energy_j)
+            was_engaged = engaged
+            rms_now, continuous_force = device.force_budget
+            rms_force = max(rms_force, rms_now)
             if engaged:
                 f = out.force_device
                 device.command_force((float(f[0]), float(f[1]), float(f[2])))
@@ -332,6 +347,9 @@ def run_trial(spec: TrialSpec) -> TrialResult:
         "contact_events": vehicle.contact_events,
         "mean_force_n": force_sum / max(force_ticks, 1),
         "max_force_n": force_max,
+        "max_port_energy_mj": port_energy * 1e3 if math.isfinite(port_energy) else 0.0,
+        "max_rms_force_n": rms_force,
+        "continuous_force_n": continuous_force,
         "lapses": pilot.lapses,
         "servo_hz": spec.servo_hz,
         "physics_hz": spec.servo_hz * substeps,

@@ -70,6 +70,8 @@ class ServoStats:
     faults: collections.Counter[str] = field(default_factory=collections.Counter)
     min_barrier: float = math.inf
     overruns: int = 0
+    max_port_energy_j: float = -math.inf  #: the passivity observer's largest E while engaged (J)
+    pc_ticks: int = 0  #: engaged ticks on which the passivity controller added damping
 
     def __post_init__(self) -> None:
         self.periods = np.zeros(self.capacity)
@@ -100,6 +102,8 @@ class ServoStats:
             "period_max_ms": float(periods.max() * 1e3),
             "filter_p50_us": float(np.percentile(self.filter_values(), 50) * 1e6),
             "filter_p99_us": float(np.percentile(self.filter_values(), 99) * 1e6),
+            "port_energy_max_mj": float(self.max_port_energy_j * 1e3) if math.isfinite(self.max_port_energy_j) else 0.0,
+            "passivity_ticks": float(self.pc_ticks),
         }
 
 
@@ -173,6 +177,10 @@ class ServoLoop:
         self._last_sample: Any = None
         self._last_fault: str | None = None
         self._last_tick = -math.inf
+        self._last_springs: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        safety_config = getattr(device, "safety_config", None)
+        #: N/s: the driver's slew limit (the passivity controller allows for it)
+        self._max_force_rate = float(getattr(safety_config, "max_force_rate", math.inf))
         self._last_watchdog = -math.inf
         workspace = getattr(getattr(device, "capabilities", None), "workspace", None)
         self._workspace = workspace
@@ -284,8 +292,11 @@ class ServoLoop:
             if math.isfinite(margin):
                 self.controller.filter.set_extra_margin(min(margin, self.estimator.max_margin_m))
             output = self.controller.step(
-                np.asarray(stylus.position), bool(stylus.buttons & 1), bool(stylus.buttons & 2), vehicle
-            )
+                np.asarray(stylus.position), bool(stylus.buttons & 1), bool(stylus.buttons & 2), vehicle,
+                stylus_velocity=stylus.velocity, period_s=min(max(period, 1e-4), 0.05),
+                applied_force=self._applied_law_force(stylus),
+                max_force_step=self._max_force_rate * min(max(period, 1e-4), 0.05),
+            )  # fmt: skip
             in_dead_zone = output.in_dead_zone
             filter_time = output.filter.solve_time_s
             if output.filter.barrier_table.shape[0]:
@@ -305,11 +316,18 @@ class ServoLoop:
             self._last_fault = kind
         if engaged and not was_engaged:
             self._event(now, "info", "engaged")
+            self.controller.reset_port()  # the device port starts from rest
         force = (0.0, 0.0, 0.0)
+        if engaged and output is not None and was_engaged:
+            self.stats.max_port_energy_j = max(self.stats.max_port_energy_j, output.port_energy_j)
+            self.stats.pc_ticks += output.pc_damping > 0.0
         if engaged and output is not None and not self.braking:
             force = (float(output.force_device[0]), float(output.force_device[1]), float(output.force_device[2]))
+        springs = (0.0, 0.0, 0.0)
         if self.control.render_springs and stylus is not None:
-            force = _add(force, _paper_springs(stylus.position, stylus.velocity))
+            springs = _paper_springs(stylus.position, stylus.velocity)
+            force = _add(force, springs)
+        self._last_springs = springs
         try:
             if fault is not None and self.device.connected:
                 self.device.zero_force()
@@ -339,6 +357,16 @@ class ServoLoop:
         if self.on_tick is not None:
             self.on_tick(record)
         return record
+
+    def _applied_law_force(self, stylus: Any) -> tuple[float, float, float] | None:
+        """What the device applied over the last period of the force law's output (N): its
+        report less the paper's springs rendered with it (the passivity observer books the
+        law's port, not the springs')."""
+        applied = getattr(stylus, "force", None)
+        if applied is None:
+            return None
+        s = self._last_springs
+        return (applied[0] - s[0], applied[1] - s[1], applied[2] - s[2])
 
     def _vehicle_in_map(self, telemetry: VehicleTelemetry, placement: MapPlacement, now: float) -> VehicleSample:
         """The vehicle in the map frame, predicted to when a command decided now takes effect."""

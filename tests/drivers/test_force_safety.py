@@ -116,3 +116,47 @@ def test_invalid_reconnect_policy() -> None:
         ReconnectPolicy(initial_delay=5.0, max_delay=1.0)
     with pytest.raises(DeviceConfigError):
         ReconnectPolicy(factor=0.5)
+
+
+# ---------------------------------------------------------------- continuous-force budget
+def _budgeted(**kwargs: float) -> ForceSafety:
+    cfg = ForceSafetyConfig(ramp_time=0.0, max_force_rate=math.inf, **kwargs)  # type: ignore[arg-type]
+    s = ForceSafety(cfg, 3.3, 0.88)
+    s.rearm(0.0)
+    for k in range(cfg.small_force_cycles):
+        s.filter(ZERO, (k + 1) * 0.001)
+    return s
+
+
+def test_budget_allows_the_peak_then_the_continuous_force() -> None:
+    """A sustained 3.3 N push on a Touch (0.88 N continuous, 10 s heating): the peak while
+    the RMS is under 0.8 * 0.88 N (hand-checked: 3.3^2 (1 - exp(-t/10)) = 0.704^2 at
+    t = 0.466 s), then down to 0.88 N and held there."""
+    s = _budgeted()
+    t, out = 0.005, []
+    for _ in range(20000):  # 20 s at 1 kHz
+        t += 0.001
+        out.append(_norm(s.filter((3.3, 0.0, 0.0), t)))
+        assert s.rms_force <= 0.88 + 1e-9
+    assert out[400] == pytest.approx(3.3)  # 0.4 s: still the peak
+    assert out[600] < 3.3  # 0.6 s: derating
+    assert out[-1] == pytest.approx(0.88, abs=1e-6)
+    assert s.budget_limited > 0
+
+
+@settings(max_examples=100, deadline=None)
+@given(commands=st.lists(vec, min_size=50, max_size=400), hold=st.floats(min_value=0.001, max_value=0.1))
+def test_budget_rms_never_exceeds_the_continuous_force(commands: list[tuple[float, float, float]], hold: float) -> None:
+    s = _budgeted(thermal_time_s=0.5)  # a short time constant so that a few hundred commands heat it
+    t = 0.005
+    for cmd in commands:
+        t += hold
+        s.filter(cmd, t)
+        assert s.rms_force <= 0.88 + 1e-9
+
+
+def test_budget_follows_the_configured_continuous_force() -> None:
+    s = _budgeted(continuous_force=0.5)
+    assert s.continuous_force == 0.5
+    with pytest.raises(DeviceConfigError, match="budget_knee"):
+        ForceSafetyConfig(budget_knee=1.0)
