@@ -291,6 +291,7 @@ class Service:
             gc.collect()
             gc.freeze()
             self.servo.start()
+            self._event("info", "servo loop: " + "; ".join(self.servo.scheduling))
             tasks = [
                 asyncio.create_task(self._sender(), name="setpoint sender"),
                 asyncio.create_task(self._link_monitor(), name="link monitor"),
@@ -429,8 +430,9 @@ class Service:
         with contextlib.suppress(Exception):
             await asyncio.wait_for(self.link.close(), 5.0)
         if self.telemetry is not None:
-            with contextlib.suppress(Exception):
-                self.telemetry.close()
+            # flushing a recording can take seconds on a loaded machine: off the event loop,
+            # so that the loop's heartbeat (and the hang exit behind it) carries on
+            await _in_daemon_thread(self.telemetry.close, "telemetry close", 20.0)
         if self._owns_device and self._device is not None:
             with contextlib.suppress(Exception):
                 self._device.close()
@@ -1080,3 +1082,25 @@ class Service:
             f"{quirks.display_name} did not enter {quirks.offboard_mode}: it reports {snap.mode or 'nothing'} "
             f"(DO_SET_MODE acks: {acks}; {texts})"
         )
+
+
+async def _in_daemon_thread(fn: Callable[[], object], name: str, timeout_s: float) -> None:
+    """Run ``fn`` on a daemon thread and wait for it (at most ``timeout_s``) without blocking
+    the event loop; its exceptions are logged, and a call still running is left behind
+    (a daemon thread does not hold up the exit, where the default executor would)."""
+    done = threading.Event()
+
+    def run() -> None:
+        try:
+            fn()
+        except Exception:
+            log.warning("%s failed", name, exc_info=True)
+        finally:
+            done.set()
+
+    threading.Thread(target=run, name=name, daemon=True).start()
+    deadline = time.monotonic() + timeout_s
+    while not done.is_set() and time.monotonic() < deadline:
+        await asyncio.sleep(0.05)
+    if not done.is_set():
+        log.warning("%s still running after %.0f s: left behind", name, timeout_s)

@@ -17,6 +17,9 @@ Tables::
     auto_engage = false              # take off and start offboard without the button gesture
     render_springs = false           # add the paper's centring/plane springs in the service
                                      # (true for a real Touch; the sim backend has its own)
+    realtime_priority = 50           # SCHED_FIFO for the servo thread where permitted (0: never)
+    lock_memory = false              # mlockall the process (true on a companion computer)
+    gil_switch_interval_s = 0.0005   # CPython's GIL hand-over interval (0: leave CPython's 5 ms)
 
     [vehicle]
     url = "udpin://0.0.0.0:14540"    # MAVSDK connection URL (PX4 SITL sends its offboard link here)
@@ -122,10 +125,23 @@ class ControlConfig:
     setpoint_rate_hz: float = 50.0
     auto_engage: bool = False
     render_springs: bool = False
+    realtime_priority: int = 50
+    lock_memory: bool = False
+    gil_switch_interval_s: float = 0.0005
 
     def __post_init__(self) -> None:
         _number("control.servo_rate_hz", self.servo_rate_hz, minimum=100.0)
         _number("control.setpoint_rate_hz", self.setpoint_rate_hz, minimum=20.0)
+        prio = self.realtime_priority
+        if isinstance(prio, bool) or not isinstance(prio, int) or not 0 <= prio <= 99:
+            raise ConfigError(
+                f"control.realtime_priority: must be an integer in [0, 99] (0: SCHED_OTHER), got {prio!r}"
+            )
+        if not isinstance(self.lock_memory, bool):
+            raise ConfigError(f"control.lock_memory: must be true or false, got {self.lock_memory!r}")
+        gil = _number("control.gil_switch_interval_s", self.gil_switch_interval_s, positive=False, minimum=0.0)
+        if gil > 0.005:
+            raise ConfigError(f"control.gil_switch_interval_s: must be in [0, 0.005] s (0: CPython's), got {gil!r}")
 
 
 def _optional(where: str, value: Any, **kw: Any) -> float | None:

@@ -143,7 +143,7 @@ async def run_demo(
             process = subprocess.Popen(
                 [sys.executable, "-m", "sim.cli", "emulator", "--map", str(m.source), "--fixed-altitude",
                  "--connect", f"udp://127.0.0.1:{port}"],
-                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=_die_with_parent,
             )  # fmt: skip
         else:
             base = emulator_config or EmulatorConfig(fixed_altitude=True)
@@ -269,3 +269,13 @@ async def run_demo(
         result.truth = truth.kind if truth is not None else ""
         result.ground_truth = rows
     return result
+
+
+def _die_with_parent() -> None:
+    """In a child before exec (Linux): SIGTERM when the parent dies, however it dies (a
+    hang exit or a SIGKILL leaves no one to stop the emulator otherwise)."""
+    if sys.platform == "linux":
+        import ctypes
+        import signal
+
+        ctypes.CDLL(None).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG

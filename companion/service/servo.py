@@ -37,6 +37,7 @@ import numpy as np
 from companion.controller import ControlOutput, Engagement, TeleopController, VehicleSample
 from companion.placement import MapPlacement
 from companion.service.config import ControlConfig, EstimatorConfig, SafetyConfig
+from companion.service.realtime import lock_memory, promote_current_thread, set_gil_switch_interval
 from companion.service.sdnotify import Notifier
 from companion.service.state import (
     Accuracy,
@@ -178,6 +179,8 @@ class ServoLoop:
         self._last_fault: str | None = None
         self._last_tick = -math.inf
         self._last_springs: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        #: what the servo thread got: scheduling, memory locking, GIL interval (set by start)
+        self.scheduling: list[str] = []
         safety_config = getattr(device, "safety_config", None)
         #: N/s: the driver's slew limit (the passivity controller allows for it)
         self._max_force_rate = float(getattr(safety_config, "max_force_rate", math.inf))
@@ -188,8 +191,14 @@ class ServoLoop:
 
     # ---------------------------------------------------------------- thread
     def start(self) -> None:
-        self._thread = threading.Thread(target=self._run, name="servo", daemon=True)
+        """Start the 1 kHz thread (real-time where permitted: :mod:`companion.service.realtime`);
+        ``scheduling`` then says what it got."""
+        control = self.control
+        self.scheduling = [lock_memory(control.lock_memory), set_gil_switch_interval(control.gil_switch_interval_s)]
+        started = threading.Event()
+        self._thread = threading.Thread(target=self._run, args=(started,), name="servo", daemon=True)
         self._thread.start()
+        started.wait(1.0)
 
     def stop(self, timeout: float = 2.0) -> None:
         self._stop.set()
@@ -205,7 +214,10 @@ class ServoLoop:
         """Monotonic time of the last completed tick (s)."""
         return self._last_tick
 
-    def _run(self) -> None:
+    def _run(self, started: threading.Event | None = None) -> None:
+        self.scheduling.insert(0, "servo thread " + promote_current_thread(self.control.realtime_priority))
+        if started is not None:
+            started.set()
         next_deadline = self.clock()
         try:
             while not self._stop.is_set():
