@@ -301,13 +301,13 @@ class ServoLoop:
         filter_time = 0.0
         if stylus is not None and math.isfinite(telemetry.position[0]) and placement is not None:
             vehicle = self._vehicle_in_map(telemetry, placement, now)
+            port_period = min(max(period, 1e-4), 0.05)  # s: what the force is held for, bounded
             if math.isfinite(margin):
                 self.controller.filter.set_extra_margin(min(margin, self.estimator.max_margin_m))
             output = self.controller.step(
                 np.asarray(stylus.position), bool(stylus.buttons & 1), bool(stylus.buttons & 2), vehicle,
-                stylus_velocity=stylus.velocity, period_s=min(max(period, 1e-4), 0.05),
-                applied_force=self._applied_law_force(stylus),
-                max_force_step=self._max_force_rate * min(max(period, 1e-4), 0.05),
+                stylus_velocity=stylus.velocity, period_s=port_period,
+                applied_force=self._applied_law_force(stylus), max_force_step=self._max_force_rate * port_period,
             )  # fmt: skip
             in_dead_zone = output.in_dead_zone
             filter_time = output.filter.solve_time_s
