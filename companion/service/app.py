@@ -464,6 +464,7 @@ class Service:
             servo.braking = True
         start = time.monotonic()
         slow_since = math.inf
+        ended = f"still moving after {_BRAKE_S:g} s"
         with contextlib.suppress(LinkError):
             while time.monotonic() - start < _BRAKE_S:
                 north, east = self._stall_brake()
@@ -480,8 +481,12 @@ class Service:
                 elif not math.isfinite(slow_since):
                     slow_since = now
                 if now - slow_since >= 0.3:
+                    ended = f"below {_BRAKE_SPEED:g} m/s for 0.3 s"
                     break
                 await asyncio.sleep(0.02)
+        speed = float(np.hypot(*self.vehicle_box.snapshot().velocity[:2]))
+        self._event("info", f"braked {'under the CBF' if servo is not None else 'on v_sp = -v'} for "
+                            f"{time.monotonic() - start:.2f} s: {ended} (now {speed:.2f} m/s)")  # fmt: skip
 
     async def _leave_holding(self, was: FlightPhase, why: str) -> None:
         """Every way out: stop MAVSDK's re-send and make the vehicle hold (PX4 Hold, ArduPilot
@@ -495,10 +500,14 @@ class Service:
         if self._commanding:
             if self.link_status.connected:
                 await self._brake()
+                asked = time.monotonic()
                 try:
                     await self.link.stop_offboard()
+                    self._event("info", f"{why}: {quirks.hold_mode} accepted {time.monotonic() - asked:.2f} s "
+                                        "after the request")  # fmt: skip
                 except LinkError as exc:
                     self._event("warning", f"{why}: leaving offboard: {exc}")
+                start = asked  # the hold timeout counts from the request, not from the brake
             else:
                 await asyncio.get_running_loop().run_in_executor(None, self.link.stop_setpoints_now)
             self._commanding = False

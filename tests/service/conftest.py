@@ -70,6 +70,7 @@ class Flight:
     relay: UdpRelay | None
     report: ServiceReport | None = None
     marks: dict[str, float] = field(default_factory=dict)
+    wall_marks: dict[str, float] = field(default_factory=dict)  #: the same marks in time.monotonic() s
     modes: ModeLog | None = None
     task: asyncio.Task[ServiceReport] | None = None
 
@@ -103,7 +104,14 @@ class Flight:
     def mark(self, name: str) -> float:
         """Record the emulator's time now under ``name`` (s of simulated time)."""
         self.marks[name] = self.sim_time()
+        self.wall_marks[name] = time.monotonic()
         return self.marks[name]
+
+    def events_after(self, name: str) -> list[str]:
+        """The service's events from the mark ``name`` on, each with its time after it (s)."""
+        assert self.report is not None
+        t0 = self.wall_marks[name]
+        return [f"+{t - t0:.2f} {level} {text}" for t, level, text in self.report.events if t >= t0 - 0.05]
 
 
 async def wait_until(predicate: Callable[[], bool], timeout: float, what: str) -> None:

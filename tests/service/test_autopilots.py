@@ -399,6 +399,7 @@ def test_every_way_out_ends_holding_within_2_s(hallway, autopilot: str, way: str
     assert flight.modes is not None and flight.report is not None
     hold = flight.modes.first_after(flight.marks["out"], HOLDING[autopilot]) - flight.marks["out"]
     print(f"{autopilot} {way}: holding +{hold:.2f} s, exit {flight.report.exit_code}; {flight.modes.modes}")
+    print("\n".join(flight.events_after("out")))
     assert hold <= 2.0
     if way == "exception":
         assert flight.report.exit_code == 1
