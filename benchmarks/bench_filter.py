@@ -2,11 +2,14 @@
 
 Prints, side by side from one run on the paper hallway over N random states:
   * the full filter step (cull + barrier evaluation + QP + CBF force),
-  * piqp's bare update+solve of the same QP (the floor for this design),
+  * the filter's exact 2-variable QP solver (companion.qp.exact2d) alone on the same QPs,
+    and piqp's bare update+solve of them (the solver the filter used before, still its
+    solver for the box-bounded and slack QPs); answers checked against piqp's,
   * the same QPs solved by Gurobi (the paper's solver) at its best: one persistent model
     with fixed rows updated in place (chgCoeff, RHS, linear objective), dual simplex,
-    one thread; alone, against bare piqp on the same states (the fair solver ratio),
-    and inside the filter's step in piqp's place; Gurobi's answers checked against piqp's,
+    one thread; alone, against the exact solver and bare piqp on the same states (the
+    fair solver ratios), and inside the filter's step in the exact solver's place;
+    Gurobi's answers checked against piqp's,
   * Clarabel one-shot (a second open solver),
 and the full step against map size (10, 100, 1k, 10k obstacles), with the ratios the
 targets are stated in. "QP states" are the states the filter itself solves a QP for
@@ -76,43 +79,56 @@ def time_full_step(f: CBFFilter, states: list, core: CoreParams) -> tuple[list[i
     return times, needed_qp
 
 
-class _Replay:
-    """Stands in for one bound piqp instance: hands back recorded answers in order."""
+def replay_without_qp(f: CBFFilter, states: list, core: CoreParams) -> list[int]:
+    """Time full steps over ``states`` with the filter's exact QP solves replayed (see main)."""
+    import companion.cbf as cbf
 
-    def __init__(self, answers: list[np.ndarray]) -> None:
-        self._answers = iter(answers)
+    original = cbf._solve_record
+    recorded: list[tuple[int, float, float]] = []
 
-    def solve_bound(self) -> np.ndarray:
-        return next(self._answers).copy()
+    def recorder(record: np.ndarray, m: int, r: np.ndarray, x: np.ndarray, z: np.ndarray) -> int:
+        code = int(original(record, m, r, x, z))
+        recorded.append((code, float(x[0]), float(x[1])))
+        return code
 
+    cbf._solve_record = recorder
+    try:
+        for pos, vel, u_ref in states:
+            f.solve(pos, vel, u_ref)
+        answers = iter(recorded)
 
-def replay_without_piqp(f: CBFFilter, states: list, core: CoreParams) -> list[int]:
-    """Time full steps over ``states`` with the direct piqp solves replayed (see main)."""
-    recorded: dict[int, list[np.ndarray]] = {}
-    originals = list(f._direct)
+        def replay(record: np.ndarray, m: int, r: np.ndarray, x: np.ndarray, z: np.ndarray) -> int:
+            code, x[0], x[1] = next(answers)
+            return code
 
-    class Recorder:
-        def __init__(self, qp: object, m: int) -> None:
-            self.qp, self.m = qp, m
-
-        def solve_bound(self) -> np.ndarray | None:
-            x = self.qp.solve_bound()  # type: ignore[attr-defined]
-            recorded.setdefault(self.m, []).append(x)
-            return x
-
-    f._direct = [None] + [Recorder(qp, m) for m, qp in enumerate(originals) if qp is not None]  # type: ignore[list-item]
-    for pos, vel, u_ref in states:
-        f.solve(pos, vel, u_ref)
-    f._direct = [None] + [_Replay(recorded.get(m, [])) for m in range(1, len(originals))]  # type: ignore[list-item]
-    times, _ = time_full_step(f, states, core)
-    f._direct = originals
+        cbf._solve_record = replay
+        times, _ = time_full_step(f, states, core)
+    finally:
+        cbf._solve_record = original
     return times
+
+
+def time_exact(problems: list) -> tuple[list[int], list[np.ndarray]]:
+    """The exact solver alone per problem (rows in the filter's record layout, prepared in
+    advance; x and z preallocated, as piqp's are), and its answers."""
+    from companion.qp.exact2d import solve_record
+
+    times, xs = [], []
+    x = np.empty(2)
+    z = np.empty(64)
+    for _G, _h, _q, _p, record, m, r in problems:
+        t0 = time.perf_counter_ns()
+        solve_record(record, m, r, x, z)
+        _ = x[0]
+        times.append(time.perf_counter_ns() - t0)
+        xs.append(x.copy())
+    return times, xs
 
 
 def time_bare(problems: list, bare_solvers: dict) -> tuple[list[int], list[np.ndarray]]:
     """Bare piqp update+solve per problem, and its answers (copied after the clock stops)."""
     times, xs = [], []
-    for G, h, q, _ in problems:
+    for G, h, q, *_ in problems:
         solver, x_view = bare_solvers[G.shape[0]]
         t0 = time.perf_counter_ns()
         solver.update(None, q, None, None, G, h)
@@ -126,7 +142,7 @@ def time_bare(problems: list, bare_solvers: dict) -> tuple[list[int], list[np.nd
 def time_gurobi(model: GurobiPersistent, problems: list) -> tuple[list[int], list[np.ndarray | None]]:
     """Gurobi's QP alone per problem: update in place + optimize + read x."""
     times, xs = [], []
-    for G, h, q, _ in problems:
+    for G, h, q, *_ in problems:
         t0 = time.perf_counter_ns()
         x = model.solve(q, G, h)
         times.append(time.perf_counter_ns() - t0)
@@ -135,14 +151,23 @@ def time_gurobi(model: GurobiPersistent, problems: list) -> tuple[list[int], lis
 
 
 class _OnGurobi:
-    """Stands in for one bound piqp instance: solves its staged rows with a Gurobi model."""
+    """Stands in for the filter's exact solver (``companion.cbf._solve_record``): solves the
+    rows the kernel staged (q = -u_ref, Fortran G, h, as piqp read them) with a Gurobi model."""
 
-    def __init__(self, qp: object, model: GurobiPersistent) -> None:
-        self.q, self.G, self.h = qp._bound  # type: ignore[attr-defined]
+    def __init__(self, f: CBFFilter, model: GurobiPersistent) -> None:
+        stage = f._stage
+        rows = (stage.shape[0] - 2) // 3
+        self.q = stage[:2]
+        self.views = [(stage[2 : 2 + 2 * m].reshape(2, m).T, stage[2 + 2 * m : 2 + 3 * m]) for m in range(rows + 1)]
         self.model = model
 
-    def solve_bound(self) -> np.ndarray | None:
-        return self.model.solve(self.q, self.G, self.h)
+    def __call__(self, record: np.ndarray, m: int, r: np.ndarray, x: np.ndarray, z: np.ndarray) -> int:
+        G, h = self.views[m]
+        sol = self.model.solve(self.q, G, h)
+        if sol is None:
+            return -1
+        x[0], x[1] = sol[0], sol[1]
+        return 2
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -166,14 +191,17 @@ def main(argv: list[str] | None = None) -> int:
     # the ratio measures everything the filter does around piqp, and nothing else.
     import piqp
 
+    import companion.cbf as cbf
     from companion.qp.piqp_adapter import PiqpDense
 
     problems = []
     for pos, vel, u_ref in qp_states:
         prob, _ = f.problem(pos, vel, u_ref)
-        problems.append((np.asfortranarray(prob.G), prob.h.copy(), prob.q.copy(), prob))
+        record = np.concatenate([prob.G[:, 0], prob.G[:, 1], prob.h])  # the filter's row layout
+        problems.append((np.asfortranarray(prob.G), prob.h.copy(), prob.q.copy(), prob, record, prob.m, -prob.q))
+    time_exact(problems[:500])  # warm up
     bare_solvers: dict[int, tuple[piqp.DenseSolver, np.ndarray]] = {}
-    for G, _h, _q, _ in problems:
+    for G, *_ in problems:
         if G.shape[0] not in bare_solvers:
             configured = PiqpDense(np.eye(2), G.shape[0])  # same settings and setup as the filter's
             solver = configured._solver
@@ -183,18 +211,18 @@ def main(argv: list[str] | None = None) -> int:
     # count; unused rows free) updated in place, dual simplex, one thread. A second one
     # stands in for the filter's direct piqp instances, on the same staging buffers.
     gurobi_error = ""
-    piqp_direct = list(f._direct)
-    gurobi_direct: list[object] = []
+    exact_direct = cbf._solve_record
+    gurobi_direct: _OnGurobi | None = None
     try:
         from companion.qp.gurobi_adapter import GurobiPersistent
 
-        g_model = GurobiPersistent(2, max(G.shape[0] for G, _h, _q, _p in problems), np.eye(2))
-        step_model = GurobiPersistent(2, len(piqp_direct), np.eye(2))
-        gurobi_direct = [None] + [_OnGurobi(qp, step_model) for qp in piqp_direct[1:]]
+        g_model = GurobiPersistent(2, max(G.shape[0] for G, *_ in problems), np.eye(2))
+        step_model = GurobiPersistent(2, f._direct_rows, np.eye(2))
+        gurobi_direct = _OnGurobi(f, step_model)
         time_gurobi(g_model, problems[:500])  # warm up
-        f._direct = gurobi_direct  # type: ignore[assignment]
+        cbf._solve_record = gurobi_direct
         time_full_step(f, qp_states[:500], core)
-        f._direct = piqp_direct
+        cbf._solve_record = exact_direct
     except ImportError:
         gurobi_error = "not installed (pip install '.[bench]')"
     except Exception as exc:  # licence problems are reported, not fatal
@@ -205,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
     gc.freeze()
 
     # Interleaved rounds: each chunk of states is timed through the full step, then its QPs
-    # through bare piqp, Gurobi alone and the full step on Gurobi, so a slow spell of this
+    # through the exact solver, bare piqp, Gurobi alone and the full step on Gurobi, so a slow spell of this
     # shared machine weighs on every side of a ratio alike (timed one after the other, the
     # bare piqp p50 alone moved 14-22 us between runs). Each loop stays tight within a chunk.
     chunk = max(1000, n // 20)
@@ -213,10 +241,12 @@ def main(argv: list[str] | None = None) -> int:
     full_qp: list[int] = []
     bare: list[int] = []
     bare_x: list[np.ndarray] = []
+    exact: list[int] = []
+    exact_x: list[np.ndarray] = []
     g_times: list[int] = []
     g_x: list[np.ndarray | None] = []
     gurobi_full: list[int] = []
-    round_ratios: list[tuple[float, float]] = []
+    round_ratios: list[tuple[float, float, float]] = []  # step/piqp, gurobi/piqp, gurobi/exact
     qi = 0
     for start in range(0, n, chunk):
         block = states[start : start + chunk]
@@ -225,20 +255,24 @@ def main(argv: list[str] | None = None) -> int:
         full += t
         block_qp = [ti for ti, ndi in zip(t, nd, strict=True) if ndi]
         full_qp += block_qp
+        et, ex = time_exact(problems[qi : qi + count])
+        exact += et
+        exact_x += ex
         bt, bx = time_bare(problems[qi : qi + count], bare_solvers)
         bare += bt
         bare_x += bx
-        if gurobi_direct:
+        if gurobi_direct is not None:
             gt, gx = time_gurobi(g_model, problems[qi : qi + count])
             g_times += gt
             g_x += gx
-            f._direct = gurobi_direct  # type: ignore[assignment]
+            cbf._solve_record = gurobi_direct
             gurobi_full += time_full_step(f, qp_states[qi : qi + count], core)[0]
-            f._direct = piqp_direct
+            cbf._solve_record = exact_direct
             if bt:
-                round_ratios.append((pct(block_qp)[0] / pct(bt)[0], pct(gt)[0] / pct(bt)[0]))
+                b0 = pct(bt)[0]
+                round_ratios.append((pct(block_qp)[0] / b0, pct(gt)[0] / b0, pct(gt)[0] / pct(et)[0]))
         elif bt:
-            round_ratios.append((pct(block_qp)[0] / pct(bt)[0], math.nan))
+            round_ratios.append((pct(block_qp)[0] / pct(bt)[0], math.nan, math.nan))
         qi += count
 
     # Where the time goes in the full step (same states).
@@ -269,12 +303,12 @@ def main(argv: list[str] | None = None) -> int:
         prf.force(pos, vel)
         prf_t.append(time.perf_counter_ns() - t0)
 
-    # The same full steps with piqp's update+solve replaced by a replay of its answers:
-    # what the step costs without the QP (caches stay warmer without piqp, so this is a
-    # lower bound of the non-QP share; full minus this is piqp's cost inside the step).
-    replay_t = replay_without_piqp(f, qp_states, core)
+    # The same full steps with the exact solver replaced by a replay of its answers:
+    # what the step costs without the QP (a lower bound of the non-QP share; full minus
+    # this is the exact solver's cost inside the step).
+    replay_t = replay_without_qp(f, qp_states, core)
 
-    if gurobi_direct:
+    if gurobi_direct is not None:
         g_fail = sum(x is None for x in g_x)
         g_dx = max(
             (float(np.max(np.abs(x - xp))) for x, xp in zip(g_x, bare_x, strict=True) if x is not None), default=0.0
@@ -284,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
         gurobi_lines = [
             f"gurobi QP alone, in place    p50 {g50:8.1f}  p99 {g99:8.1f}  ({len(g_times)} QPs; "
             f"max |x - x_piqp| {g_dx:.1e}; {g_fail} not optimal)",
-            f"full step, Gurobi for piqp   p50 {gf50:8.1f}  p99 {gf99:8.1f}  (QP states)",
+            f"full step, Gurobi for exact  p50 {gf50:8.1f}  p99 {gf99:8.1f}  (QP states)",
         ]
     else:
         gurobi_lines = [f"gurobi: {gurobi_error}"]
@@ -292,7 +326,7 @@ def main(argv: list[str] | None = None) -> int:
     from companion.qp import solve_problem
 
     c_times = []
-    for _, _, _, prob in problems[: min(len(problems), 5000)]:
+    for _, _, _, prob, *_ in problems[: min(len(problems), 5000)]:
         t0 = time.perf_counter_ns()
         solve_problem(prob, "clarabel")
         c_times.append(time.perf_counter_ns() - t0)
@@ -300,16 +334,21 @@ def main(argv: list[str] | None = None) -> int:
     f50, f99 = pct(full)
     fq50, fq99 = pct(full_qp)
     b50, b99 = pct(bare)
+    e50, e99 = pct(exact)
+    e_dx = max((float(np.max(np.abs(x - xp))) for x, xp in zip(exact_x, bare_x, strict=True)), default=0.0)
     print(f"CBF filter benchmark: paper_hallway, {n} random states ({len(qp_states)} needed the QP), us per call")
     print(f"  full step, all states        p50 {f50:8.1f}  p99 {f99:8.1f}")
     print(f"  full step, states with a QP  p50 {fq50:8.1f}  p99 {fq99:8.1f}")
+    print(f"  exact 2-D QP alone (filter's) p50 {e50:7.2f}  p99 {e99:8.2f}  (max |x - x_piqp| {e_dx:.1e})")
     print(f"  bare piqp update+solve       p50 {b50:8.1f}  p99 {b99:8.1f}")
     print(f"    of which: barrier kernel p50 {pct(kernel)[0]:.1f}, force law p50 {pct(force_t)[0]:.1f}")
     r50 = pct(replay_t)[0]
-    print(f"  full step, piqp replayed     p50 {r50:8.1f}  (piqp in the step ~{fq50 - r50:.1f}, the rest {r50:.1f})")
     print(
-        f"    full - bare piqp p50 {fq50 - b50:+.1f}: the step without its QP {r50:.1f}, "
-        f"piqp inside the step vs alone {fq50 - r50 - b50:+.1f}"
+        f"  full step, QP replayed       p50 {r50:8.1f}  (exact QP in the step ~{fq50 - r50:.1f}, the rest {r50:.1f})"
+    )
+    print(
+        f"    full - exact QP p50 {fq50 - e50:+.1f}: the step without its QP {r50:.1f}, "
+        f"exact QP inside the step vs alone {fq50 - r50 - e50:+.1f}"
     )
     p50_prf, p99_prf = pct(prf_t)
     print(f"  PRF force law (condition PRF) p50 {p50_prf:8.1f}  p99 {p99_prf:8.1f}")
@@ -328,12 +367,16 @@ def main(argv: list[str] | None = None) -> int:
     if g_times:
         g50, g99 = pct(g_times)
         g_rounds = [r[1] for r in round_ratios]
+        ge_rounds = [r[2] for r in round_ratios]
         print(
-            f"  gurobi QP / bare piqp p50, QP states   {g50 / b50:6.2f}   (>= 8)  "
-            f"[{min(g_rounds):.2f}-{max(g_rounds):.2f}]"
+            f"  gurobi QP / exact QP p50, QP states    {g50 / e50:6.2f}   (>= 8)  "
+            f"[{min(ge_rounds):.2f}-{max(ge_rounds):.2f}]"
         )
+        print(f"  gurobi QP / exact QP p99, QP states    {g99 / e99:6.2f}")
+        print(f"  gurobi QP alone / full step p50, QP states {g50 / fq50:6.2f}")
+        print(f"  gurobi QP / bare piqp p50, QP states   {g50 / b50:6.2f}  [{min(g_rounds):.2f}-{max(g_rounds):.2f}]")
         print(f"  gurobi QP / bare piqp p99, QP states   {g99 / b99:6.2f}")
-        print(f"  full step on Gurobi / on piqp p50      {pct(gurobi_full)[0] / fq50:6.2f}")
+        print(f"  full step on Gurobi / on exact p50     {pct(gurobi_full)[0] / fq50:6.2f}")
 
     sizes = (10, 100, 1000, 10000) if not args.quick else (10, 100, 1000)
     per_size = max(5000, n // 10)

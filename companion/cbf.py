@@ -15,6 +15,12 @@ pillars), the distance at which the row's normalised right-hand side, ~ -p^2 |q|
 along the box axes, falls below -a. Cost then grows with the obstacles *near* the
 vehicle, not with the map.
 
+**Solvers.** The QP over the CBF rows alone (no acceleration box, up to ``_DIRECT_ROWS``
+rows, and each working-set subset above that) is solved exactly by
+:func:`companion.qp.exact2d.solve_record` (KKT enumeration for 2 variables, ~1 us). piqp
+(persistent instances) solves the QP with the acceleration box, re-solves any QP the
+exact solver reports infeasible, and solves the slack QP below.
+
 **Failures are results, not exceptions.** Status ``relaxed``: the rows conflict
 (possible with the acceleration box or in tight corners); a second QP with one shared
 slack s >= 0 on every normalised row, min 1/2|u - u_ref|^2 + w/2 s^2, returns the
@@ -41,6 +47,7 @@ from companion.barriers import (
 )
 from companion.maps import Map
 from companion.params import CBFParams, CoreParams
+from companion.qp.exact2d import solve_record
 from companion.qp.piqp_adapter import PiqpDense
 from companion.qp.problem import Problem
 from companion.spatial import ObstacleGrid
@@ -235,9 +242,11 @@ class CBFFilter:
         self._r_e = self.radius_m + cbf.margin_m
         self._extra_margin = 0.0
         self._settings = np.array((cbf.p, cbf.cull_accel, self._r_e))
-        # The kernel's staging area: -u_ref, then G (Fortran (m, 2)) and h for m <= _DIRECT_ROWS;
-        # piqp copies them on update, so one buffer serves every tick.
+        # The kernel's staging area: -u_ref, then G (Fortran (m, 2)) and h for m <= _DIRECT_ROWS
+        # (read by the benchmark's solver stand-ins; the exact solver reads the record).
         self._stage = np.zeros(2 + 3 * _DIRECT_ROWS)
+        # the exact solver's multipliers (scratch: FilterResult derives its active set from u)
+        self._z = np.zeros(_DIRECT_ROWS + 1)
         self._kinds = self.barriers.kinds
         self._data = self.barriers.data
         self._exhaustive = self.barriers.exhaustive
@@ -256,16 +265,8 @@ class CBFFilter:
             self._ub = np.array([lim, lim])
             self._lb3 = np.array([-lim, -lim, 0.0])
             self._ub3 = np.array([lim, lim, np.inf])
-        # Direct solves (no acceleration box, m <= _DIRECT_ROWS rows): one piqp instance per
-        # row count, bound to its fixed views of the staging area.
-        self._direct: list[PiqpDense | None] = [None]
-        if self._lb is None:
-            stage = self._stage
-            for m in range(1, min(_DIRECT_ROWS, len(self.barriers)) + 1):
-                qp = self._qp[m] = PiqpDense(self._eye, m)
-                qp.bind(stage[:2], stage[2 : 2 + 2 * m].reshape(2, m).T, stage[2 + 2 * m : 2 + 3 * m])
-                self._direct.append(qp)
-        self._direct_rows = len(self._direct) if self._lb is None else 0
+        # Direct solves (no acceleration box, 0 < m < _direct_rows): the exact solver on the record.
+        self._direct_rows = min(_DIRECT_ROWS, len(self.barriers)) + 1 if self._lb is None else 0
 
     @property
     def extra_margin(self) -> float:
@@ -354,9 +355,9 @@ class CBFFilter:
             return FilterResult(ref, ref, _UNCONSTRAINED, record, m, k, 0.0, _perf_counter() - t0)
         if violated < 0:
             return self._fallback(velocity, u_ref, t0, "non-finite position, velocity or u_ref")
-        if 0 < m < self._direct_rows:  # the common case, inlined: one solve over all rows
-            x = self._direct[m].solve_bound()  # type: ignore[union-attr]
-            if x is not None:
+        if 0 < m < self._direct_rows:  # the common case, inlined: one exact solve over all rows
+            x = _empty(2)
+            if _solve_record(record, m, u_ref, x, self._z) >= 0:  # else: piqp below, as infeasible
                 x0, x1 = x.tolist()
                 if x0 * x0 + x1 * x1 <= a_bind * a_bind:
                     return FilterResult(x, u_ref[:2], _OPTIMAL, record, m, k, 0.0, _perf_counter() - t0)
@@ -378,7 +379,7 @@ class CBFFilter:
         """Solve over the rows u_ref violates, add any row the answer violates, repeat.
 
         Exact: the final u satisfies every row and is optimal for a subset of them, hence
-        for all. Usually one piqp solve of one or two rows.
+        for all. Usually one exact solve of one or two rows; piqp when a subset is infeasible.
         """
         ref = np.array(u_ref[:2], dtype=np.float64)
         rows = record[: 4 * m].reshape(4, m)
@@ -387,11 +388,12 @@ class CBFFilter:
         in_set = np.zeros(m, dtype=np.bool_)
         in_set[:violated] = True
         subset = np.ascontiguousarray(rows[:, :violated])
-        q = -ref
+        z = np.empty(m)
         for _ in range(m):
-            qp = self._instance(subset.shape[1])
-            x = qp.solve_rows(q, subset[:2].T, subset[2])
-            if x is None or not (math.isfinite(x[0]) and math.isfinite(x[1])):
+            x = np.empty(2)
+            if _solve_record(subset.reshape(-1), subset.shape[1], ref, x, z) < 0 or not (
+                math.isfinite(x[0]) and math.isfinite(x[1])
+            ):
                 return self._solve_rows(ref, record, m, k, velocity)
             if add_violated_rows(rows, x[0], x[1], in_set, 1e-9) == 0:
                 return FilterResult(x, ref, FilterStatus.OPTIMAL, record, m, k)
@@ -432,6 +434,10 @@ class CBFFilter:
     def _solve_rows(self, u_ref: np.ndarray, record: np.ndarray, m: int, k: int, velocity: np.ndarray) -> FilterResult:
         if m == 0:  # only the acceleration box is active
             return FilterResult(np.clip(u_ref, self._lb, self._ub), u_ref, FilterStatus.OPTIMAL, record, m, k)
+        if self._lb is None and m <= _DIRECT_ROWS:
+            x = np.empty(2)
+            if _solve_record(record, m, u_ref, x, self._z) >= 0 and math.isfinite(x[0]) and math.isfinite(x[1]):
+                return FilterResult(x, u_ref, FilterStatus.OPTIMAL, record, m, k)
         rows = record[: 4 * m].reshape(4, m)
         G = rows[:2].T
         h = rows[2]
@@ -476,6 +482,7 @@ _UNCONSTRAINED = FilterStatus.UNCONSTRAINED
 _OPTIMAL = FilterStatus.OPTIMAL
 _empty = np.empty
 _perf_counter = time.perf_counter
+_solve_record = solve_record  # module-level for the hot path (the benchmark swaps it)
 
 
 def _as_vectors(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:
