@@ -78,6 +78,7 @@ _TARGET_MISMATCH_S = 0.5  # that long off: the setpoints are not arriving
 _RESUME_MAX_AGE_S = 1800.0  # a saved placement older than this is not resumed
 _BRAKE_S = 1.4  # at most this long of stopping under the CBF before leaving offboard (holding < 2 s)
 _BRAKE_SPEED = 0.15  # m/s: slow enough to hand over to the autopilot's hold
+_TASKS_STOP_S = 0.5  # s: how long a way out waits for the service's tasks before braking
 
 
 class FlightPhase(enum.Enum):
@@ -416,10 +417,19 @@ class Service:
         self.notifier.stopping()
         for task in tasks:
             task.cancel()
-        if tasks:
-            await asyncio.wait(tasks, timeout=2.0)
+        pending: set[asyncio.Task[None]] = set()
+        if tasks:  # a task that has not stopped within 0.5 s does not delay the brake
+            _, pending = await asyncio.wait(tasks, timeout=_TASKS_STOP_S)
+            if pending:
+                names = ", ".join(sorted(t.get_name() for t in pending))
+                self._event("warning", f"stopping: {names} still running {_TASKS_STOP_S:g} s after cancelling")
         with contextlib.suppress(Exception):  # the servo (if alive) brakes under the CBF on the way
-            await asyncio.wait_for(self._leave_holding(was, "stopping"), self.config.safety.hold_timeout_s + 8.0)
+            async with asyncio.timeout(self.config.safety.hold_timeout_s + 8.0):
+                await self._leave_holding(was, "stopping")
+        if pending:
+            for task in pending:
+                task.cancel()
+            await asyncio.wait(pending, timeout=2.0)
         if self.servo is not None:
             self.servo.stop()
         if self._device is not None:
@@ -428,7 +438,8 @@ class Service:
         if self.watchdog is not None:
             self.watchdog.stop()
         with contextlib.suppress(Exception):
-            await asyncio.wait_for(self.link.close(), 5.0)
+            async with asyncio.timeout(5.0):
+                await self.link.close()
         if self.telemetry is not None:
             # flushing a recording can take seconds on a loaded machine: off the event loop,
             # so that the loop's heartbeat (and the hang exit behind it) carries on
@@ -833,7 +844,8 @@ class Service:
         vcfg = self.config.vehicle
         if not self.link_status.connected:
             try:
-                await asyncio.wait_for(self._link_up.wait(), vcfg.connect_timeout_s)
+                async with asyncio.timeout(vcfg.connect_timeout_s):  # not wait_for: see link._within
+                    await self._link_up.wait()
             except TimeoutError:
                 raise EngageRefusedError(f"no telemetry from the vehicle for {vcfg.connect_timeout_s:g} s") from None
         await self._wait_ready()

@@ -194,8 +194,15 @@ def _resolve(
 
 
 async def _within(future: asyncio.Future[T], timeout_s: float, what: str) -> T:
+    """``future``'s result within ``timeout_s`` (s), else :class:`LinkError` naming ``what``.
+
+    ``asyncio.timeout``, not ``asyncio.wait_for``: on Python 3.11, wait_for returns the
+    result when a cancellation arrives as the future completes, and the cancellation is
+    lost (CPython gh-86296, fixed in 3.12). The setpoint sender then ran on through a
+    stop, and every way out waited 2 s for it before braking (seen twice in CI)."""
     try:
-        return await asyncio.wait_for(future, timeout_s)
+        async with asyncio.timeout(timeout_s):
+            return await future
     except TimeoutError:
         raise LinkError(f"{what}: no answer within {timeout_s:g} s") from None
     except LinkError:
