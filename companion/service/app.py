@@ -58,7 +58,7 @@ from companion.maps import Map, load_map
 from companion.placement import MapPlacement, check_fit
 from companion.service.autopilots import AutopilotQuirks
 from companion.service.config import PlacementMode, ServiceConfig
-from companion.service.link import MavsdkLink, VehicleLink
+from companion.service.link import MavsdkLink, VehicleLink, in_daemon_thread
 from companion.service.sdnotify import Notifier, watchdog_interval_s
 from companion.service.servo import ServoLoop, TickRecord, margin_for
 from companion.service.state import CommandBox, LinkStatus, PlacementBox, VehicleBox
@@ -443,7 +443,11 @@ class Service:
         if self.telemetry is not None:
             # flushing a recording can take seconds on a loaded machine: off the event loop,
             # so that the loop's heartbeat (and the hang exit behind it) carries on
-            await _in_daemon_thread(self.telemetry.close, "telemetry close", 20.0)
+            finished, error = await in_daemon_thread(self.telemetry.close, "telemetry close", 20.0)
+            if error is not None:
+                log.warning("telemetry close failed", exc_info=error)
+            if not finished:
+                log.warning("telemetry close still running after 20 s: left behind")
         if self._owns_device and self._device is not None:
             with contextlib.suppress(Exception):
                 self._device.close()
@@ -1104,24 +1108,3 @@ class Service:
             f"(DO_SET_MODE acks: {acks}; {texts})"
         )
 
-
-async def _in_daemon_thread(fn: Callable[[], object], name: str, timeout_s: float) -> None:
-    """Run ``fn`` on a daemon thread and wait for it (at most ``timeout_s``) without blocking
-    the event loop; its exceptions are logged, and a call still running is left behind
-    (a daemon thread does not hold up the exit, where the default executor would)."""
-    done = threading.Event()
-
-    def run() -> None:
-        try:
-            fn()
-        except Exception:
-            log.warning("%s failed", name, exc_info=True)
-        finally:
-            done.set()
-
-    threading.Thread(target=run, name=name, daemon=True).start()
-    deadline = time.monotonic() + timeout_s
-    while not done.is_set() and time.monotonic() < deadline:
-        await asyncio.sleep(0.05)
-    if not done.is_set():
-        log.warning("%s still running after %.0f s: left behind", name, timeout_s)

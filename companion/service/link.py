@@ -44,7 +44,7 @@ from companion.errors import LinkError
 from companion.service.autopilots import AutopilotQuirks, quirks_for
 from companion.service.state import VehicleBox
 
-__all__ = ["CommandAck", "Health", "MavsdkLink", "VehicleLink"]
+__all__ = ["CommandAck", "Health", "MavsdkLink", "VehicleLink", "in_daemon_thread"]
 
 log = logging.getLogger("haptic_cbf.link")
 
@@ -482,21 +482,36 @@ class MavsdkLink(VehicleLink):
         self._mavsdk = None
         if mavsdk is not None:
             # destroy() may wait for MAVSDK's threads; never let it block the loop or the exit
-            done = threading.Event()
-
-            def destroy() -> None:
-                with contextlib.suppress(Exception):
-                    mavsdk.destroy()
-                done.set()
-
-            threading.Thread(target=destroy, name="mavsdk-destroy", daemon=True).start()
-            deadline = time.monotonic() + 3.0
-            while not done.is_set() and time.monotonic() < deadline:
-                await asyncio.sleep(0.02)
-            if not done.is_set():
+            finished, _ = await in_daemon_thread(mavsdk.destroy, "mavsdk-destroy", 3.0, poll_s=0.02)
+            if not finished:
                 log.warning("MAVSDK did not shut down within 3 s; leaving it to the process exit")
         self._commands.close()
         self._setpoints.close()
+
+
+async def in_daemon_thread(
+    fn: Callable[[], object], name: str, timeout_s: float, *, poll_s: float = 0.05
+) -> tuple[bool, Exception | None]:
+    """Run ``fn`` on a daemon thread named ``name`` and wait for it, at most ``timeout_s``
+    (s), without blocking the event loop: (finished, the exception it raised). A call still
+    running is left behind: a daemon thread does not hold up the exit, where the default
+    executor would (``asyncio.run`` joins it)."""
+    done = threading.Event()
+    error: list[Exception] = []
+
+    def run() -> None:
+        try:
+            fn()
+        except Exception as exc:
+            error.append(exc)
+        finally:
+            done.set()
+
+    threading.Thread(target=run, name=name, daemon=True).start()
+    deadline = time.monotonic() + timeout_s
+    while not done.is_set() and time.monotonic() < deadline:
+        await asyncio.sleep(poll_s)
+    return done.is_set(), (error[0] if error else None)
 
 
 def monotonic() -> float:
