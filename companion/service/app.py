@@ -2,8 +2,11 @@
 
 Threads and tasks:
 
-- the **servo thread** (:class:`~companion.service.servo.ServoLoop`, 1 kHz): stylus, CBF,
-  force, the command to fly; pings systemd's watchdog itself;
+- the **servo loop** (:class:`~companion.service.servo.ServoLoop`, 1 kHz): stylus, CBF,
+  force, the command to fly. By default in its own process, which opens the device
+  (:class:`~companion.service.servo_process.ServoProcess`: shared-memory slots, and the
+  systemd watchdog pinged here while its ticks are fresh); a thread of this process when
+  a device or tick hook is handed in (the tests) or ``control.servo_process = false``;
 - the **loop watchdog** thread (:class:`LoopWatchdog`): if the event loop stops beating
   while the service flies, it stops MAVSDK's setpoint re-send itself (MAVSDK would keep
   re-sending the last setpoint at 20 Hz); if the loop stays stuck for
@@ -53,14 +56,16 @@ from typing import Any
 import numpy as np
 
 from companion.controller import TeleopController
-from companion.errors import EngageRefusedError, HapticCbfError, LinkError
+from companion.errors import DeviceError, EngageRefusedError, HapticCbfError, LinkError
 from companion.maps import Map, load_map
 from companion.placement import MapPlacement, check_fit
 from companion.service.autopilots import AutopilotQuirks
 from companion.service.config import PlacementMode, ServiceConfig
 from companion.service.link import MavsdkLink, VehicleLink, in_daemon_thread
+from companion.service.realtime import renice_process_threads, set_gil_switch_interval
 from companion.service.sdnotify import Notifier, watchdog_interval_s
-from companion.service.servo import ServoLoop, TickRecord, margin_for
+from companion.service.servo import EngageGesture, ServoLoop, TickRecord, margin_for
+from companion.service.servo_process import ServoProcess, ServoSpec, vehicle_in_map
 from companion.service.state import CommandBox, LinkStatus, PlacementBox, VehicleBox
 from companion.vehicle_model import VelocityResponse
 
@@ -159,6 +164,7 @@ class Service:
         map: Map | None = None,
         on_tick: Callable[[TickRecord], None] | None = None,
         telemetry: Any = None,
+        device_factory: Callable[[Any], Any] | None = None,
     ) -> None:
         self.config = config
         self.map = map or load_map(config.map)
@@ -173,6 +179,8 @@ class Service:
         )
         self._device = device
         self._owns_device = device is None
+        #: a picklable callable that opens the device in the servo process (the demo's Touch)
+        self._device_factory = device_factory
         self.vehicle_box = VehicleBox()
         self.command_box = CommandBox()
         self.placement_box = PlacementBox()
@@ -181,7 +189,7 @@ class Service:
         self.telemetry = telemetry
         self._on_tick = on_tick
         self.phase = FlightPhase.IDLE
-        self.servo: ServoLoop | None = None
+        self.servo: ServoLoop | ServoProcess | None = None
         self.watchdog: LoopWatchdog | None = None
         self.report = ServiceReport()
         self.quirks: AutopilotQuirks | None = None
@@ -200,7 +208,7 @@ class Service:
         self._commanding = False  #: setpoints may be in MAVSDK's re-send (offboard started)
         self._hold_wanted = False
         self._hold_asked = -math.inf
-        self._buttons_since = math.inf
+        self._gesture = EngageGesture(_ENGAGE_HOLD_S)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._watchdog_trip: float = math.nan
         #: (monotonic s, north, east) of the setpoints sent in the last seconds (local m/s)
@@ -232,29 +240,65 @@ class Service:
     def vehicle_in_map(self) -> tuple[np.ndarray, float] | None:
         """The vehicle's reported position (m) and heading (rad) in the map frame, or None
         before the map is placed or a position has arrived (what a pilot's display shows)."""
-        placement = self.placement_box.get()
-        snap = self.vehicle_box.snapshot()
-        if placement is None or not math.isfinite(snap.position[0]):
-            return None
-        n, e = placement.to_map(float(snap.position[0]), float(snap.position[1]))
-        return np.array((n, e)), placement.yaw_to_map(snap.yaw)
+        return vehicle_in_map(self.placement_box.get(), self.vehicle_box.snapshot())
+
+    @property
+    def servo_in_process(self) -> bool:
+        """The servo loop runs in its own process (``control.servo_process``, with the device
+        opened there); False: a thread of this process (a device or tick hook handed in)."""
+        return self.config.control.servo_process and (
+            self._device_factory is not None or (self._device is None and self._on_tick is None)
+        )
 
     def _tick_hook(self, record: TickRecord) -> None:
-        sample = self.servo._last_sample if self.servo is not None else None
-        now = record.t
+        sample = self.servo.last_sample if isinstance(self.servo, ServoLoop) else None
         centred = record.output is not None and record.output.in_dead_zone
-        if sample is not None and (sample.buttons & 3) == 3 and centred:
-            if not math.isfinite(self._buttons_since):
-                self._buttons_since = now
-            elif now - self._buttons_since >= _ENGAGE_HOLD_S and self._loop is not None:
-                self._buttons_since = math.inf
-                self._loop.call_soon_threadsafe(self._engage_requested.set)
-        elif sample is not None and (sample.buttons & 3) != 3:
-            self._buttons_since = math.inf
+        if sample is not None and self._gesture.update(sample.buttons, centred, record.t):
+            self._request_engage_threadsafe()
         if self.telemetry is not None:
             self.telemetry.publish_tick(record, self)
         if self._on_tick is not None:
             self._on_tick(record)
+
+    def _request_engage_threadsafe(self) -> None:
+        if self._loop is not None:
+            self._loop.call_soon_threadsafe(self._engage_requested.set)
+
+    def _start_servo(self, controller: TeleopController) -> ServoLoop | None:
+        """The servo loop as configured: a :class:`ServoProcess` (left unstarted in
+        ``self.servo``; None is returned) or a thread (returned unstarted)."""
+        if self.servo_in_process:
+            device_source = self._device_factory or dict(self.config.device)
+            hub = getattr(self.telemetry, "hub", None)
+            spec = ServoSpec(
+                controller, self.config.control, self.config.safety, self.estimator, self.response, device_source,
+                telemetry_period_s=getattr(hub, "record_period_s", None),
+            )  # fmt: skip
+            self.servo = ServoProcess(
+                spec, self.vehicle_box, self.link_status, self.placement_box,
+                is_offboard=lambda: self.phase is FlightPhase.OFFBOARD, notifier=self.notifier,
+                watchdog_interval_s=watchdog_interval_s(), on_engage=self._request_engage_threadsafe,
+                on_telemetry=self._publish_row if self.telemetry is not None else None,
+            )  # fmt: skip
+            self.command_box = self.servo.command_box
+            return None
+        if self._device is None:
+            from drivers import open_device
+
+            self._device = open_device(self.config.device)
+        servo = ServoLoop(
+            self._device, controller, self.vehicle_box, self.command_box, self.link_status,
+            self.config.control, self.config.safety, placement_box=self.placement_box,
+            estimator=self.estimator, response=self.response, notifier=self.notifier,
+            watchdog_interval_s=watchdog_interval_s(), on_tick=self._tick_hook,
+        )  # fmt: skip
+        self.servo = servo
+        return servo
+
+    def _publish_row(self, row: tuple[Any, ...]) -> None:
+        """A telemetry row from the servo process, to the hub (its reader thread)."""
+        if self.telemetry is not None:
+            self.telemetry.publish_row(row, self)
 
     # ----------------------------------------------------------------- run
     async def run(self, *, stop: asyncio.Event | None = None, duration_s: float | None = None) -> ServiceReport:
@@ -265,10 +309,10 @@ class Service:
         failure: BaseException | None = None
         heartbeat = asyncio.create_task(self._loop_heartbeat(), name="loop heartbeat")
         try:
-            if self._device is None:
+            if not self.servo_in_process and self._device is None:
                 from drivers import open_device
 
-                self._device = open_device(self.config.device)
+                self._device = open_device(self.config.device)  # a bad device fails before the link
             self.notifier.status("connecting to the autopilot")
             await self.link.connect(self.vehicle_box)
             self.link_status.autopilot = self.link.autopilot
@@ -279,19 +323,24 @@ class Service:
             if not self._controller_injected:
                 controller.response = self.response  # the identified loop of this autopilot
             controller.warm_up()  # JIT compile before the 1 kHz thread needs it
-            self.servo = ServoLoop(
-                self._device, controller, self.vehicle_box, self.command_box, self.link_status,
-                self.config.control, self.config.safety, placement_box=self.placement_box,
-                estimator=self.estimator, response=self.response, notifier=self.notifier,
-                watchdog_interval_s=watchdog_interval_s(), on_tick=self._tick_hook,
-            )  # fmt: skip
+            thread = self._start_servo(controller)
             self.watchdog = LoopWatchdog(self.link, self.link_status, self.config.safety.loop_stall_s, self._on_trip)
             self.watchdog.start()
             # Everything allocated so far (MAVSDK, numba, the map) is long-lived: move it out
             # of the collector's sight so full collections stay short during flight.
             gc.collect()
             gc.freeze()
-            self.servo.start()
+            if thread is not None:
+                thread.start()
+            else:
+                assert isinstance(self.servo, ServoProcess)
+                # the sender and MAVSDK's callbacks hand the GIL over as fast as in thread mode
+                set_gil_switch_interval(self.config.control.gil_switch_interval_s)
+                finished, error = await in_daemon_thread(self.servo.start, "servo process start", 70.0)
+                if error is not None or not finished:
+                    raise DeviceError(f"servo process: {error or 'not started after 70 s'}")
+                self.servo.scheduling.append(renice_process_threads(self.config.control.service_nice))
+            assert self.servo is not None
             self._event("info", "servo loop: " + "; ".join(self.servo.scheduling))
             tasks = [
                 asyncio.create_task(self._sender(), name="setpoint sender"),
@@ -599,7 +648,7 @@ class Service:
         self._engage_requested.clear()
         self._hold_wanted = self._hold_wanted or need_hold_on_return
         if self.servo is not None:
-            self.servo.engagement.require_centre(why)
+            self.servo.require_centre(why)
 
     # --------------------------------------------------------------- tasks
     async def _sender(self) -> None:
@@ -635,14 +684,15 @@ class Service:
                 self._yaw_setpoint += yaw_rate * period
                 down = self._down_command()
                 try:
-                    await self.link.send_velocity(north, east, down, math.degrees(self._yaw_setpoint))
-                    self._sent.append((time.monotonic(), north, east))
+                    left = await self.link.send_velocity(north, east, down, math.degrees(self._yaw_setpoint))
+                    left = left if left is not None else time.monotonic()
+                    self._sent.append((left, north, east))
                     self.link_status.setpoints_sent += 1
                     if north == 0.0 and east == 0.0:
                         self.link_status.zero_setpoints_sent += 1
                     if command.engaged and not stalled and math.isfinite(command.sample_time):
                         slot = self._latency_count % len(self._latencies)
-                        self._latencies[slot] = time.monotonic() - command.sample_time
+                        self._latencies[slot] = left - command.sample_time  # sample to setpoint leaving
                         self._latency_count += 1
                 except LinkError as exc:
                     self._event("warning", f"setpoint not sent: {exc}")
@@ -823,7 +873,7 @@ class Service:
     @property
     def flying(self) -> bool:
         """True while offboard is active and the operator's commands flow."""
-        return self.phase is FlightPhase.OFFBOARD and self.servo is not None and self.servo.engagement.engaged
+        return self.phase is FlightPhase.OFFBOARD and self.servo is not None and self.servo.engaged
 
     async def _flight(self) -> None:
         """Engage -> prepare -> take off (or resume) -> prime -> offboard; again after a hold."""
@@ -881,7 +931,7 @@ class Service:
         self._check_fit("entering offboard")
         await self._wait_for_centred_stylus()
         if self.servo is not None:
-            self.servo.engagement.require_centre("entering offboard")
+            self.servo.require_centre("entering offboard")
         await self._start_offboard()
         self._hold_wanted = False
         self.link_status.offboard = True
@@ -1071,8 +1121,7 @@ class Service:
         waits as long as it takes, reminding the operator every 5 s."""
         last_warning = -math.inf
         while True:
-            out = self.servo.last_output if self.servo is not None else None
-            if out is not None and out.in_dead_zone:
+            if self.servo is not None and self.servo.centred:
                 return
             now = time.monotonic()
             if now - last_warning > 5.0:
@@ -1107,4 +1156,3 @@ class Service:
             f"{quirks.display_name} did not enter {quirks.offboard_mode}: it reports {snap.mode or 'nothing'} "
             f"(DO_SET_MODE acks: {acks}; {texts})"
         )
-

@@ -20,6 +20,10 @@ Tables::
     realtime_priority = 50           # SCHED_FIFO for the servo thread where permitted (0: never)
     lock_memory = false              # mlockall the process (true on a companion computer)
     gil_switch_interval_s = 0.0005   # CPython's GIL hand-over interval (0: leave CPython's 5 ms)
+    servo_process = true             # run the servo loop in its own process, which opens the
+                                     # device (false: a thread; a device handed in uses a thread)
+    service_nice = -10               # nice for the service's other threads (event loop, MAVSDK,
+                                     # setpoint sending) where permitted (0: leave)
 
     [vehicle]
     url = "udpin://0.0.0.0:14540"    # MAVSDK connection URL (PX4 SITL sends its offboard link here)
@@ -128,6 +132,8 @@ class ControlConfig:
     realtime_priority: int = 50
     lock_memory: bool = False
     gil_switch_interval_s: float = 0.0005
+    servo_process: bool = True
+    service_nice: int = -10
 
     def __post_init__(self) -> None:
         _number("control.servo_rate_hz", self.servo_rate_hz, minimum=100.0)
@@ -139,6 +145,11 @@ class ControlConfig:
             )
         if not isinstance(self.lock_memory, bool):
             raise ConfigError(f"control.lock_memory: must be true or false, got {self.lock_memory!r}")
+        nice = self.service_nice
+        if isinstance(nice, bool) or not isinstance(nice, int) or not -20 <= nice <= 19:
+            raise ConfigError(f"control.service_nice: must be an integer in [-20, 19], got {nice!r}")
+        if not isinstance(self.servo_process, bool):
+            raise ConfigError(f"control.servo_process: must be true or false, got {self.servo_process!r}")
         gil = _number("control.gil_switch_interval_s", self.gil_switch_interval_s, positive=False, minimum=0.0)
         if gil > 0.005:
             raise ConfigError(f"control.gil_switch_interval_s: must be in [0, 0.005] s (0: CPython's), got {gil!r}")
@@ -215,9 +226,7 @@ class PlacementConfig:
             try:
                 object.__setattr__(self, "mode", PlacementMode(str(self.mode)))
             except ValueError:
-                raise ConfigError(
-                    f"placement.mode: must be start-pose, local or geodetic, got {self.mode!r}"
-                ) from None
+                raise ConfigError(f"placement.mode: must be start-pose, local or geodetic, got {self.mode!r}") from None
         if not isinstance(self.align_heading, bool):
             raise ConfigError(f"placement.align_heading: must be true or false, got {self.align_heading!r}")
         for name in ("north_m", "east_m", "yaw_deg"):

@@ -178,11 +178,27 @@ async def run_demo(
         position, yaw = placed
         return PilotView(position, yaw, service.flying)
 
-    pilot = operator if operator is not None else WaypointPilot(m, perceive, teleop=cfg.params.teleop)
-    device = create_device("sim", operator=pilot, realtime=True, **(device_options or {}))
-    device.open()
-    service = Service(cfg, device=device, map=m, telemetry=telemetry)
+    device: Any = None
+    pilot: Any = None
+    if operator is None and cfg.control.servo_process:
+        # the pilot holds the Touch in the servo process and sees what it sees (the inbox)
+        touch = DemoTouch(m, cfg.params.teleop, dict(device_options or {}))
+        service = Service(cfg, map=m, telemetry=telemetry, device_factory=touch)
+    else:
+        pilot = operator if operator is not None else WaypointPilot(m, perceive, teleop=cfg.params.teleop)
+        device = create_device("sim", operator=pilot, realtime=True, **(device_options or {}))
+        device.open()
+        service = Service(cfg, device=device, map=m, telemetry=telemetry)
     service_ref.append(service)
+
+    def progress() -> tuple[list[int], bool]:
+        """The pilot's targets reached so far, and whether it is done."""
+        if pilot is not None:
+            return list(getattr(pilot, "reached", [])), bool(getattr(pilot, "done", False))
+        remote = getattr(service.servo, "operator_progress", None)
+        return (list(remote[0]), bool(remote[1])) if remote is not None else (list(final_progress[0]), False)
+
+    final_progress: list[Any] = [[]]
     stop = asyncio.Event()
     started = time.monotonic()
     estimate: list[tuple[float, float, float]] = []
@@ -195,13 +211,14 @@ async def run_demo(
             placed = service.vehicle_in_map()
             if placed is not None and service.phase.value in ("offboard", "priming", "hold"):
                 estimate.append((time.monotonic(), float(placed[0][0]), float(placed[0][1])))
-            reached = getattr(pilot, "reached", [])
+            reached, done = progress()
+            final_progress[0] = reached
             while announced < len(reached):
                 print(f"  target {reached[announced] + 1} reached at {time.monotonic() - started:5.1f} s", flush=True)
                 announced += 1
             if interactive:
                 print(f"\r  {service.phase.value:10s} {time.monotonic() - started:6.1f} s ", end="", flush=True)
-            if until_done and getattr(pilot, "done", False):
+            if until_done and done:
                 await asyncio.sleep(0.5)  # hover over the last target for a moment
                 break
             if emulator is not None:
@@ -217,7 +234,8 @@ async def run_demo(
         report = await service.run(stop=stop)
     finally:
         watcher.cancel()
-        device.close()
+        if device is not None:
+            device.close()
         if emulator is not None:
             emulator.stop()
         if process is not None:
@@ -232,7 +250,7 @@ async def run_demo(
     radius = cfg.params.vehicle_radius_m or m.vehicle_radius_m
     result = DemoResult(
         report=report,
-        targets_reached=list(getattr(pilot, "reached", [])),
+        targets_reached=progress()[0] if pilot is not None else list(final_progress[0]),
         targets_total=len(m.targets),
         flight_time_s=time.monotonic() - started,
     )
@@ -269,6 +287,30 @@ async def run_demo(
         result.truth = truth.kind if truth is not None else ""
         result.ground_truth = rows
     return result
+
+
+@dataclass(frozen=True)
+class DemoTouch:
+    """Opens the demo's simulated Touch, held by a :class:`~sim.waypoint_pilot.WaypointPilot`,
+    in the servo process (picklable: the service sends it there). The pilot sees the vehicle
+    through the process's :class:`~companion.service.servo_process.ChildView`."""
+
+    map: Map
+    teleop: Any
+    device_options: dict[str, Any]
+
+    def __call__(self, view: Any) -> Any:
+        from drivers import create_device
+        from sim.waypoint_pilot import PilotView, WaypointPilot
+
+        def perceive() -> PilotView | None:
+            placed = view.vehicle_in_map()
+            if placed is None:
+                return None
+            return PilotView(placed[0], placed[1], view.flying)
+
+        pilot = WaypointPilot(self.map, perceive, teleop=self.teleop)
+        return create_device("sim", operator=pilot, realtime=True, **self.device_options).open()
 
 
 def _die_with_parent() -> None:

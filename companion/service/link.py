@@ -114,8 +114,9 @@ class VehicleLink(abc.ABC):
         """DO_SET_MODE to this autopilot's ``mode``; returns the (first final) MAV_RESULT."""
 
     @abc.abstractmethod
-    async def send_velocity(self, north: float, east: float, down: float, yaw_deg: float) -> None:
-        """One velocity setpoint (m/s, local NED) with absolute yaw (deg)."""
+    async def send_velocity(self, north: float, east: float, down: float, yaw_deg: float) -> float | None:
+        """One velocity setpoint (m/s, local NED) with absolute yaw (deg); returns when it left
+        (monotonic s, taken where the link hands it to the socket; None: not known)."""
 
     @abc.abstractmethod
     async def start_offboard(self) -> None:
@@ -448,11 +449,14 @@ class MavsdkLink(VehicleLink):
         p1, p2, p3 = self.quirks.mode_command(mode, armed)
         return await self._command_long(176, (p1, p2, p3), f"DO_SET_MODE {mode}")
 
-    async def send_velocity(self, north: float, east: float, down: float, yaw_deg: float) -> None:
+    async def send_velocity(self, north: float, east: float, down: float, yaw_deg: float) -> float | None:
         setpoint = self._velocity_type(north, east, down, yaw_deg)
-        await _within(
-            self._setpoints.submit(lambda: self._offboard.set_velocity_ned(setpoint)), 1.0, "velocity setpoint"
-        )
+
+        def send() -> float:
+            self._offboard.set_velocity_ned(setpoint)  # MAVSDK has sent it when this returns
+            return time.monotonic()
+
+        return await _within(self._setpoints.submit(send), 1.0, "velocity setpoint")
 
     async def start_offboard(self) -> None:
         await _within(self._commands.submit(self._offboard.start), self.command_timeout_s, "start offboard")

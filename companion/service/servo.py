@@ -30,7 +30,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -45,19 +45,26 @@ from companion.service.state import (
     LinkStatus,
     PlacementBox,
     SetpointCommand,
-    VehicleBox,
     VehicleTelemetry,
 )
 from companion.vehicle_model import DisturbanceObserver, SetpointHistory, VelocityResponse, estimator_margin
 from drivers.errors import DeviceConnectionError, DeviceError, DeviceTimeoutError, ProtocolError
 
-__all__ = ["ServoLoop", "ServoStats", "TickRecord", "margin_for"]
+__all__ = ["EngageGesture", "ServoLoop", "ServoStats", "TickRecord", "margin_for"]
 
 log = logging.getLogger("haptic_cbf.servo")
 
 _SPRINGS_CENTRING = 15.0  # N/m, the paper's light centring spring (render_springs)
 _SPRINGS_PLANE = 300.0  # N/m, plane constraint at the workspace centre height
 _SPRINGS_PLANE_DAMPING = 2.0  # N s/m
+
+
+class VehicleSource(Protocol):
+    """Where the loop reads the vehicle from: a :class:`VehicleBox`, or the servo process's view."""
+
+    last_message: float  #: monotonic s of the newest telemetry of any kind
+
+    def snapshot(self) -> VehicleTelemetry: ...
 
 
 @dataclass
@@ -101,6 +108,9 @@ class ServoStats:
             "period_p50_ms": float(np.percentile(periods, 50) * 1e3),
             "period_p99_ms": float(np.percentile(periods, 99) * 1e3),
             "period_max_ms": float(periods.max() * 1e3),
+            "periods_over_2ms": float(np.count_nonzero(periods > 2e-3)),
+            "periods_over_3ms": float(np.count_nonzero(periods > 3e-3)),
+            "period_max_tick": float(np.argmax(periods) + 1),
             "filter_p50_us": float(np.percentile(self.filter_values(), 50) * 1e6),
             "filter_p99_us": float(np.percentile(self.filter_values(), 99) * 1e6),
             "port_energy_max_mj": float(self.max_port_energy_j * 1e3) if math.isfinite(self.max_port_energy_j) else 0.0,
@@ -128,7 +138,7 @@ class ServoLoop:
         self,
         device: Any,
         controller: TeleopController,
-        vehicle_box: VehicleBox,
+        vehicle_box: VehicleSource,
         command_box: CommandBox,
         link_status: LinkStatus,
         control: ControlConfig,
@@ -140,6 +150,7 @@ class ServoLoop:
         notifier: Notifier | None = None,
         watchdog_interval_s: float | None = None,
         on_tick: Callable[[TickRecord], None] | None = None,
+        before_tick: Callable[[], None] | None = None,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.device = device
@@ -152,6 +163,7 @@ class ServoLoop:
         self.notifier = notifier
         self.watchdog_interval_s = watchdog_interval_s
         self.on_tick = on_tick
+        self.before_tick = before_tick  #: called first in every tick (the servo process reads its inbox)
         self.clock = clock
         self.placement_box = placement_box
         self.estimator = estimator or EstimatorConfig()
@@ -190,15 +202,25 @@ class ServoLoop:
         self.last_output: ControlOutput | None = None
 
     # ---------------------------------------------------------------- thread
+    def prepare(self) -> list[str]:
+        """Lock memory and set the GIL switch interval as configured; returns what it got
+        (the start of ``scheduling``)."""
+        control = self.control
+        self.scheduling = [lock_memory(control.lock_memory), set_gil_switch_interval(control.gil_switch_interval_s)]
+        return self.scheduling
+
     def start(self) -> None:
         """Start the 1 kHz thread (real-time where permitted: :mod:`companion.service.realtime`);
         ``scheduling`` then says what it got."""
-        control = self.control
-        self.scheduling = [lock_memory(control.lock_memory), set_gil_switch_interval(control.gil_switch_interval_s)]
+        self.prepare()
         started = threading.Event()
-        self._thread = threading.Thread(target=self._run, args=(started,), name="servo", daemon=True)
+        self._thread = threading.Thread(target=self.run, args=(started,), name="servo", daemon=True)
         self._thread.start()
         started.wait(1.0)
+
+    def request_stop(self) -> None:
+        """Ask the loop to end after the current tick (thread-safe, returns at once)."""
+        self._stop.set()
 
     def stop(self, timeout: float = 2.0) -> None:
         self._stop.set()
@@ -214,7 +236,29 @@ class ServoLoop:
         """Monotonic time of the last completed tick (s)."""
         return self._last_tick
 
-    def _run(self, started: threading.Event | None = None) -> None:
+    @property
+    def engaged(self) -> bool:
+        """Operator commands flow (the engagement interlock)."""
+        return self.engagement.engaged
+
+    @property
+    def centred(self) -> bool:
+        """The stylus was in the dead-zone on the last tick that ran the controller."""
+        out = self.last_output
+        return out is not None and out.in_dead_zone
+
+    @property
+    def last_sample(self) -> Any:
+        """The newest stylus sample (None before the first)."""
+        return self._last_sample
+
+    def require_centre(self, why: str) -> None:
+        """Disengage; flying resumes only after the stylus has been back in the dead-zone."""
+        self.engagement.require_centre(why)
+
+    def run(self, started: threading.Event | None = None) -> None:
+        """The loop, in the calling thread, until :meth:`request_stop` (SCHED_FIFO where
+        permitted); any exception ends it with ``error`` set and the outputs zeroed."""
         self.scheduling.insert(0, "servo thread " + promote_current_thread(self.control.realtime_priority))
         if started is not None:
             started.set()
@@ -250,6 +294,8 @@ class ServoLoop:
 
     def tick(self) -> TickRecord:
         """One servo period (public for lockstep tests)."""
+        if self.before_tick is not None:
+            self.before_tick()
         now = self.clock()
         period = now - self._last_tick if math.isfinite(self._last_tick) else self.period
         fault: str | None = None
@@ -444,6 +490,30 @@ class ServoLoop:
             return  # the asyncio side is hung: let systemd kill us
         self.notifier.watchdog()
         self._last_watchdog = now
+
+
+class EngageGesture:
+    """Both stylus buttons held for ``hold_s`` (s) with the stylus centred: engage. Fires
+    once per hold; releasing either button re-arms it."""
+
+    def __init__(self, hold_s: float = 1.0) -> None:
+        self.hold_s = hold_s
+        self._since = math.inf
+
+    def update(self, buttons: int, centred: bool, now: float) -> bool:
+        """Feed one tick (button bits, stylus in the dead-zone, monotonic s); True when it fires."""
+        if (buttons & 3) != 3:
+            self._since = math.inf
+            return False
+        if not centred:
+            return False
+        if not math.isfinite(self._since):
+            self._since = now
+            return False
+        if now - self._since >= self.hold_s:
+            self._since = math.inf
+            return True
+        return False
 
 
 #: Waiting states: held safe like faults, but neither counted nor logged as errors.

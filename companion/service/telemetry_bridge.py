@@ -13,10 +13,11 @@ import numpy as np
 
 if TYPE_CHECKING:
     from companion.service.app import Service
+    from companion.service.config import ControlConfig
     from companion.service.servo import TickRecord
-    from companion.telemetry import TelemetryHub
+    from companion.telemetry import TelemetryHub, TelemetryRecord
 
-__all__ = ["ServiceTelemetry"]
+__all__ = ["ServiceTelemetry", "tick_record"]
 
 _EVENT_KINDS = (
     ("device stale", "fault.stale_device"),
@@ -42,27 +43,27 @@ class ServiceTelemetry:
         self._map_logged = False
         self._last_contact = False
 
-    def publish_tick(self, record: TickRecord, service: Service) -> None:
-        from companion.telemetry import TelemetryRecord
-
-        hub = self.hub
+    def _log_map_once(self, service: Service) -> None:
         if not self._map_logged:
             self._map_logged = True
-            hub.log_map(service.map, service.controller.filter.names, service.controller.filter.radius_m)
-        if record.output is None or record.vehicle is None or not hub.wants(record.t):
+            self.hub.log_map(service.map, service.controller.filter.names, service.controller.filter.radius_m)
+
+    def publish_tick(self, record: TickRecord, service: Service) -> None:
+        """One tick of the servo thread (decimated by the hub)."""
+        self._log_map_once(service)
+        if not self.hub.wants(record.t):
             return
-        out = record.output
-        v_sent = out.velocity_setpoint if record.engaged else np.zeros(2)
-        control = service.config.control
-        hub.publish(
-            TelemetryRecord.from_control(
-                record.t, record.vehicle.position, record.vehicle.velocity, record.vehicle.yaw, out,
-                v_sent=v_sent, servo_period_s=record.period, link_ok=service.link_status.connected,
-                device_ok=record.fault is None or not record.fault.startswith(("device", "invalid", "stylus")),
-                engaged=record.engaged, condition=control.condition, mode=control.mode,
-                contact=bool(out.filter.barrier_table.shape[0] and out.filter.min_barrier <= 0.0),
-            )
-        )  # fmt: skip
+        row = tick_record(record, service.config.control, service.link_status.connected)
+        if row is not None:
+            self.hub.publish(row)
+
+    def publish_row(self, row: tuple[Any, ...], service: Service) -> None:
+        """One row from the servo process (:meth:`TelemetryRecord.to_tuple`), already decimated."""
+        from companion.telemetry import TelemetryRecord
+
+        self._log_map_once(service)
+        if self.hub.wants(row[0]):
+            self.hub.publish(TelemetryRecord.from_tuple(row))
 
     def event(self, t: float, level: str, text: str) -> None:
         kind = next((k for prefix, k in _EVENT_KINDS if prefix in text), "info")
@@ -74,3 +75,20 @@ class ServiceTelemetry:
     @property
     def stats(self) -> Any:
         return self.hub.stats()
+
+
+def tick_record(record: TickRecord, control: ControlConfig, link_ok: bool) -> TelemetryRecord | None:
+    """The telemetry record of one servo tick (None before the controller has run)."""
+    from companion.telemetry import TelemetryRecord
+
+    if record.output is None or record.vehicle is None:
+        return None
+    out = record.output
+    v_sent = out.velocity_setpoint if record.engaged else np.zeros(2)
+    return TelemetryRecord.from_control(
+        record.t, record.vehicle.position, record.vehicle.velocity, record.vehicle.yaw, out,
+        v_sent=v_sent, servo_period_s=record.period, link_ok=link_ok,
+        device_ok=record.fault is None or not record.fault.startswith(("device", "invalid", "stylus")),
+        engaged=record.engaged, condition=control.condition, mode=control.mode,
+        contact=bool(out.filter.barrier_table.shape[0] and out.filter.min_barrier <= 0.0),
+    )  # fmt: skip

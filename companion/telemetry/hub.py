@@ -779,6 +779,13 @@ class TelemetryHub:
             self._thread = threading.Thread(target=self._run, name="telemetry-writer", daemon=True)
             self._thread.start()
 
+    @property
+    def record_period_s(self) -> float | None:
+        """The shortest period (s) at which records are kept (None: no sink wants any)."""
+        periods = [p for p, on in ((self._rr_period, self._process is not None),
+                                   (self._log_period, self._flight_log is not None)) if on]  # fmt: skip
+        return min(periods) if periods else None
+
     # ------------------------------------------------------------- servo thread
     def wants(self, t: float) -> bool:
         """True if a record at ``t`` (s) would be kept; lets the caller skip building one."""

@@ -196,11 +196,14 @@ def run_flight(
     modes: bool = False,
     drop_ids: set[int] | None = None,
     drop_up_ids: set[int] | None = None,
+    device_factory: Any = None,
 ) -> Flight:
     """Fly ``scenario`` once the service is flying (or at once, ``wait_flying=False``);
     returns the finished flight. The emulator sends to the service as PX4 SITL does
     (``--connect``), optionally through a :class:`sim.relay.UdpRelay` that can cut it
-    (``drop_ids`` / ``drop_up_ids``: messages the relay drops from the start)."""
+    (``drop_ids`` / ``drop_up_ids``: messages the relay drops from the start).
+    ``device_factory``: the servo runs in its own process and opens the device with it
+    (``operator_factory`` is then unused)."""
     from drivers import create_device
     from sim import Emulator, EmulatorConfig
 
@@ -234,10 +237,16 @@ def run_flight(
                     return None
                 return PilotView(placed[0], placed[1], box[0].flying)
 
-            device = create_device("sim", operator=operator_factory(perceive), realtime=True)
-            device.open()
-            used = wrap_device(device) if wrap_device else device
-            service = Service(cfg, device=used, map=m, controller=controller)
+            device: Any = None
+            used: Any = None
+            if device_factory is not None:
+                cfg = replace(cfg, control=replace(cfg.control, servo_process=True))
+                service = Service(cfg, map=m, controller=controller, device_factory=device_factory)
+            else:
+                device = create_device("sim", operator=operator_factory(perceive), realtime=True)
+                device.open()
+                used = wrap_device(device) if wrap_device else device
+                service = Service(cfg, device=used, map=m, controller=controller)
             box.append(service)
             flight = Flight(service, emu, used, relay, modes=mode_log)
             stop = asyncio.Event()
@@ -250,7 +259,8 @@ def run_flight(
             finally:
                 stop.set()
                 flight.report = await asyncio.wait_for(task, 30.0)
-                device.close()
+                if device is not None:
+                    device.close()
                 if relay:
                     relay.close()
                 if mode_log is not None:

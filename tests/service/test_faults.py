@@ -53,9 +53,9 @@ def test_device_stale_zeroes_force_and_velocity_and_needs_recentring(hallway) ->
         flight.device.fault = None  # samples flow again, stylus still pushed forward
         await asyncio.sleep(1.0)
         marks["after_clear"] = emulator_time(flight)
-        marks["engaged_off_centre"] = float(flight.service.servo.engagement.engaged)
+        marks["engaged_off_centre"] = float(flight.service.servo.engaged)
         hand.command()  # back to the dead-zone: engagement returns
-        await wait_until(lambda: flight.service.servo.engagement.engaged, 5.0, "re-engagement")
+        await wait_until(lambda: flight.service.servo.engaged, 5.0, "re-engagement")
         hand.command(forward_mps=0.8)
         await wait_until(lambda: np.linalg.norm(flight.velocity()) > 0.4, 10.0, "flying again")
 
