@@ -28,6 +28,9 @@ def test_demo_flies_the_paper_hallway_through_all_five_targets(hallway) -> None:
     assert truth[:, GROUND_TRUTH_FIELDS.index("clearance")].min() > 0.0
     assert truth[:, GROUND_TRUTH_FIELDS.index("in_contact")].max() == 0.0
     assert result.report.servo["rate_hz"] > 500.0
+    # the default: the servo loop ran in its own process, and its statistics came back from it
+    assert any(t.startswith("servo loop:") and "in its own process" in t for _, _, t in result.report.events)
+    assert result.report.servo["ticks"] > 10_000
 
 
 def push_north(seconds: float):
