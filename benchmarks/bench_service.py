@@ -30,6 +30,7 @@ import contextlib
 import multiprocessing
 import os
 import sys
+import time
 from dataclasses import replace
 from typing import Any
 
@@ -39,10 +40,22 @@ from companion.service.demo import run_demo
 
 def _spin(stop: Any, parent: int) -> None:
     """A CPU-bound process at normal priority (ends with the benchmark, however it ends)."""
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, 0, 0)  # nice 0, whatever the benchmark's process has
     x = 0
     while not stop.is_set() and os.getppid() == parent:
         for _ in range(10_000):
             x += 1
+
+
+def _steal() -> float:
+    """CPU time the hypervisor gave to others so far (s, all CPUs; 0 where not reported)."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+        return float(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return 0.0
 
 
 def _bare_loop(seconds: float, priority: int, out: Any) -> None:
@@ -131,16 +144,21 @@ def main() -> int:
     }
     rows: list[tuple[str, Any, list[str]]] = []
     floor: dict[str, float] | None = None
+    steal: dict[str, float] = {}
+    cpus = os.cpu_count() or 1
     for key in args.setups.split(","):
+        before, start = _steal(), time.monotonic()
         if key.strip() == "floor":
             floor = _floor(args.seconds)
+            steal["machine floor (bare)"] = 100.0 * (_steal() - before) / (cpus * (time.monotonic() - start))
             continue
         label, loaded, prio, process = setups[key.strip()]
         result, scheduling = _fly(args.seconds, loaded=loaded, realtime_priority=prio, process=process)
         rows.append((label, result, scheduling))
+        steal[label] = 100.0 * (_steal() - before) / (cpus * (time.monotonic() - start))
     print(f"service benchmark: paper_hallway demo, {args.seconds:g} s per set-up, CBF feedback, 1 kHz servo target")
     print(f"{'set-up':22s} {'rate Hz':>8s} {'p50 ms':>7s} {'p99 ms':>7s} {'max ms':>7s} {'>2 ms':>6s} {'>3 ms':>6s}"
-          f" {'stalls':>6s} {'filter p50/p99 us':>18s} {'lat p50/p99 ms':>15s}")  # fmt: skip
+          f" {'stalls':>6s} {'filter p50/p99 us':>18s} {'lat p50/p99 ms':>15s} {'steal %':>8s}")  # fmt: skip
     for label, result, _ in rows:
         s = result.report.servo
         stalls = sum(n for kind, n in result.report.faults.items() if "stall" in kind)
@@ -149,16 +167,18 @@ def main() -> int:
             f" {s.get('period_max_ms', 0):7.2f} {s.get('periods_over_2ms', 0):6.0f} {s.get('periods_over_3ms', 0):6.0f}"
             f" {stalls:6d}"
             f" {s.get('filter_p50_us', 0):8.0f}/{s.get('filter_p99_us', 0):<9.0f}"
-            f" {result.report.latency_p50_ms:6.2f}/{result.report.latency_p99_ms:<8.2f}"
+            f" {result.report.latency_p50_ms:6.2f}/{result.report.latency_p99_ms:<8.2f} {steal[label]:8.2f}"
         )
     if floor is not None:
         f = floor
         print(
             f"{'machine floor (bare)':22s} {f['rate_hz']:8.1f} {f['period_p50_ms']:7.3f} {f['period_p99_ms']:7.3f}"
             f" {f['period_max_ms']:7.2f} {f['periods_over_2ms']:6.0f} {f['periods_over_3ms']:6.0f}"
+            f" {'':6s} {'':18s} {'':15s} {steal['machine floor (bare)']:8.2f}"
         )
     for label, _, scheduling in rows:
         print(f"  {label}: {'; '.join(scheduling) or 'servo scheduling not reported'}")
+    print("steal %: CPU time the hypervisor gave to other guests during the set-up (noisy neighbours)")
     print("targets, loaded: period p99 <= 1.2 ms, max <= 3 ms, no stall faults; sample-to-setpoint p99 <= 3 ms")
     return 0
 

@@ -45,6 +45,7 @@ import gc
 import json
 import logging
 import math
+import os
 import sys
 import threading
 import time
@@ -62,7 +63,7 @@ from companion.placement import MapPlacement, check_fit
 from companion.service.autopilots import AutopilotQuirks
 from companion.service.config import PlacementMode, ServiceConfig
 from companion.service.link import MavsdkLink, VehicleLink, in_daemon_thread
-from companion.service.realtime import renice_process_threads, set_gil_switch_interval
+from companion.service.realtime import renice_process_threads, set_gil_switch_interval, set_threads_nice
 from companion.service.sdnotify import Notifier, watchdog_interval_s
 from companion.service.servo import EngageGesture, ServoLoop, TickRecord, margin_for
 from companion.service.servo_process import ServoProcess, ServoSpec, vehicle_in_map
@@ -209,6 +210,7 @@ class Service:
         self._hold_wanted = False
         self._hold_asked = -math.inf
         self._gesture = EngageGesture(_ENGAGE_HOLD_S)
+        self._nice_before: int | None = None  #: this thread's nice before the run reniced it
         self._loop: asyncio.AbstractEventLoop | None = None
         self._watchdog_trip: float = math.nan
         #: (monotonic s, north, east) of the setpoints sent in the last seconds (local m/s)
@@ -339,7 +341,12 @@ class Service:
                 finished, error = await in_daemon_thread(self.servo.start, "servo process start", 70.0)
                 if error is not None or not finished:
                     raise DeviceError(f"servo process: {error or 'not started after 70 s'}")
+                self._nice_before = os.getpriority(os.PRIO_PROCESS, 0)
                 self.servo.scheduling.append(renice_process_threads(self.config.control.service_nice))
+                if self.config.control.setpoint_priority > 0:
+                    self.servo.scheduling.append(
+                        await self.link.promote_setpoint_sender(self.config.control.setpoint_priority)
+                    )
             assert self.servo is not None
             self._event("info", "servo loop: " + "; ".join(self.servo.scheduling))
             tasks = [
@@ -514,6 +521,8 @@ class Service:
             self.report.latency_p99_ms = float(np.percentile(self._latencies[:n], 99) * 1e3)
         self.report.events.sort(key=lambda e: e[0])
         self.notifier.close()
+        if self._nice_before is not None:  # this process may go on (a demo, a test): as it was
+            set_threads_nice(self._nice_before)
 
     async def _brake(self) -> None:
         """Stop under the CBF before handing over (at most ``_BRAKE_S``), while the link is up

@@ -24,6 +24,8 @@ Tables::
                                      # device (false: a thread; a device handed in uses a thread)
     service_nice = -10               # nice for the service's other threads (event loop, MAVSDK,
                                      # setpoint sending) where permitted (0: leave)
+    setpoint_priority = 1            # SCHED_FIFO for the thread that hands setpoints to MAVSDK,
+                                     # with the servo in its own process (0: not asked)
 
     [vehicle]
     url = "udpin://0.0.0.0:14540"    # MAVSDK connection URL (PX4 SITL sends its offboard link here)
@@ -134,6 +136,7 @@ class ControlConfig:
     gil_switch_interval_s: float = 0.0005
     servo_process: bool = True
     service_nice: int = -10
+    setpoint_priority: int = 1
 
     def __post_init__(self) -> None:
         _number("control.servo_rate_hz", self.servo_rate_hz, minimum=100.0)
@@ -148,6 +151,9 @@ class ControlConfig:
         nice = self.service_nice
         if isinstance(nice, bool) or not isinstance(nice, int) or not -20 <= nice <= 19:
             raise ConfigError(f"control.service_nice: must be an integer in [-20, 19], got {nice!r}")
+        sp = self.setpoint_priority
+        if isinstance(sp, bool) or not isinstance(sp, int) or not 0 <= sp <= 99:
+            raise ConfigError(f"control.setpoint_priority: must be an integer in [0, 99] (0: not asked), got {sp!r}")
         if not isinstance(self.servo_process, bool):
             raise ConfigError(f"control.servo_process: must be true or false, got {self.servo_process!r}")
         gil = _number("control.gil_switch_interval_s", self.gil_switch_interval_s, positive=False, minimum=0.0)

@@ -42,6 +42,7 @@ import numpy as np
 
 from companion.errors import LinkError
 from companion.service.autopilots import AutopilotQuirks, quirks_for
+from companion.service.realtime import promote_current_thread
 from companion.service.state import VehicleBox
 
 __all__ = ["CommandAck", "Health", "MavsdkLink", "VehicleLink", "in_daemon_thread"]
@@ -137,6 +138,10 @@ class VehicleLink(abc.ABC):
     @abc.abstractmethod
     async def close(self) -> None:
         """Release the connection; never blocks for long."""
+
+    async def promote_setpoint_sender(self, priority: int) -> str:
+        """Ask SCHED_FIFO at ``priority`` for whatever sends the setpoints; say what it got."""
+        return "setpoints: sent from the event loop (nothing to promote)"
 
 
 class _Worker:
@@ -479,6 +484,13 @@ class MavsdkLink(VehicleLink):
 
     async def land(self) -> None:
         await _within(self._commands.submit(self._action.land), self.command_timeout_s, "land")
+
+    async def promote_setpoint_sender(self, priority: int) -> str:
+        """SCHED_FIFO for the worker that calls ``set_velocity_ned`` (the last hop of every
+        setpoint); say what it got. Only with the servo loop in its own process: a FIFO
+        thread here holding the GIL would delay a servo *thread*."""
+        text = await _within(self._setpoints.submit(lambda: promote_current_thread(priority)), 2.0, "promote")
+        return f"setpoint worker {text}"
 
     async def close(self) -> None:
         self._closed = True

@@ -29,7 +29,13 @@ import ctypes.util
 import os
 import sys
 
-__all__ = ["lock_memory", "promote_current_thread", "renice_process_threads", "set_gil_switch_interval"]
+__all__ = [
+    "lock_memory",
+    "promote_current_thread",
+    "renice_process_threads",
+    "set_gil_switch_interval",
+    "set_threads_nice",
+]
 
 _MCL_CURRENT = 1
 _MCL_FUTURE = 2
@@ -57,6 +63,19 @@ def renice_process_threads(nice: int) -> str:
     started later inherit their creator's); say what it got."""
     if nice == 0:
         return "service threads at nice 0 (control.service_nice = 0)"
+    refused, tids, error = set_threads_nice(nice)
+    if refused:
+        return (
+            f"service threads not reniced: nice {nice} refused for {refused} of {len(tids)} ({error}); "
+            "grant CAP_SYS_NICE or set Nice= in the unit"
+        )
+    return f"service threads at nice {nice}"
+
+
+def set_threads_nice(nice: int) -> tuple[int, list[int], str]:
+    """Set ``nice`` for every thread of this process; returns how many refused, the thread
+    ids, and the last refusal's reason (a higher nice than now is always permitted: the way
+    back after :func:`renice_process_threads`)."""
     try:
         tids = [int(t) for t in os.listdir("/proc/self/task")]
     except OSError:
@@ -69,12 +88,7 @@ def renice_process_threads(nice: int) -> str:
         except OSError as exc:
             refused += 1
             error = exc.strerror or str(exc)
-    if refused:
-        return (
-            f"service threads not reniced: nice {nice} refused for {refused} of {len(tids)} ({error}); "
-            "grant CAP_SYS_NICE or set Nice= in the unit"
-        )
-    return f"service threads at nice {nice}"
+    return refused, tids, error
 
 
 def lock_memory(enabled: bool) -> str:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import os
 
 import numpy as np
 from conftest import Flight, run_flight
@@ -16,7 +17,9 @@ from sim.waypoint_pilot import WallPusher
 
 
 def test_demo_flies_the_paper_hallway_through_all_five_targets(hallway) -> None:
+    nice = os.getpriority(os.PRIO_PROCESS, 0)
     result = asyncio.run(run_demo(ServiceConfig(), map=hallway, timeout_s=200.0))
+    assert os.getpriority(os.PRIO_PROCESS, 0) == nice  # the run reniced its threads, and put them back
     print(result.summary())
     assert result.report.exit_code == 0, result.report.reason
     assert result.targets_reached == [0, 1, 2, 3, 4]

@@ -105,7 +105,10 @@ def test_every_thread_of_the_process_is_reniced_where_permitted() -> None:
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="needs root to drop to an unprivileged user")
 def test_renice_refused_without_the_rights_is_said() -> None:
-    drop = "import resource; resource.setrlimit(resource.RLIMIT_NICE, (0, 0)); os.setgid(65534); os.setuid(65534)\n"
+    drop = (  # from nice 0 (the test process may have been reniced by a service run before)
+        "os.setpriority(os.PRIO_PROCESS, 0, 0)\n"
+        "import resource; resource.setrlimit(resource.RLIMIT_NICE, (0, 0)); os.setgid(65534); os.setuid(65534)\n"
+    )
     done = subprocess.run([sys.executable, "-c", _RENICE.format(drop=drop)], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     said = done.stdout.splitlines()[0]

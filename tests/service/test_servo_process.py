@@ -5,17 +5,16 @@ holds, the run fails), and orphaned (it stops by itself when the service dies)."
 from __future__ import annotations
 
 import asyncio
-import multiprocessing
 import os
 import signal
 import subprocess
 import sys
 import textwrap
 import time
-from typing import Any
+from multiprocessing import shared_memory
 
 import pytest
-from conftest import Flight, wait_until
+from conftest import Flight, run_flight, wait_until
 
 from companion.service.demo import DemoTouch
 from companion.service.servo_process import SharedSlot
@@ -55,35 +54,48 @@ def test_a_torn_or_corrupt_slot_keeps_the_previous_value() -> None:
     assert not reader.read() and reader.value == {"v": 1} and reader.torn_reads == 2
 
 
-def _write_pairs(buffer: Any, n: int) -> None:
-    slot = SharedSlot(buffer=buffer)
-    for i in range(1, n + 1):
+_WRITER = textwrap.dedent(
+    """
+    from multiprocessing import resource_tracker, shared_memory
+    from companion.service.servo_process import SharedSlot
+
+    shm = shared_memory.SharedMemory(name={name!r})
+    resource_tracker.unregister(shm._name, "shared_memory")  # the test owns it
+    slot = SharedSlot(buffer=shm.buf)
+    for i in range(1, 100_001):
         slot.write((i, 2 * i, "x" * (i % 200)))
+    del slot
+    shm.close()
+    """
+)
 
 
 def test_a_reader_in_another_process_never_sees_a_torn_value() -> None:
-    slot = SharedSlot(512)
-    ctx = multiprocessing.get_context("spawn")
-    writer = ctx.Process(target=_write_pairs, args=(slot.buffer, 100_000), daemon=True)
-    writer.start()
-    seen, last = 0, 0
-    deadline = time.monotonic() + 60.0
-    while (writer.is_alive() or slot.read()) and time.monotonic() < deadline:
-        if slot.read():
-            i, j, text = slot.value
-            assert j == 2 * i and len(text) == i % 200  # consistent
-            assert i > last  # never older than the last value read
-            last, seen = i, seen + 1
-    writer.join(5.0)
-    print(f"{seen} values read while 100000 were written; {slot.torn_reads} reads stayed torn")
-    assert last == 100_000 and seen > 100
+    """A writer in another process as fast as it can go (the service writes at 500 Hz)."""
+    shm = shared_memory.SharedMemory(create=True, size=16 + 512)
+    try:
+        slot = SharedSlot(buffer=shm.buf)
+        writer = subprocess.Popen([sys.executable, "-c", _WRITER.format(name=shm.name)])
+        seen, last = 0, 0
+        deadline = time.monotonic() + 60.0
+        while (writer.poll() is None or slot.read()) and time.monotonic() < deadline:
+            if slot.read():
+                i, j, text = slot.value
+                assert j == 2 * i and len(text) == i % 200  # consistent
+                assert i > last  # never older than the last value read
+                last, seen = i, seen + 1
+        assert writer.wait(10.0) == 0
+        print(f"{seen} values read while 100000 were written; {slot.torn_reads} reads stayed torn")
+        assert last == 100_000 and seen > 100
+        del slot
+    finally:
+        shm.close()
+        shm.unlink()
 
 
 # ------------------------------------------------------------- its ways out
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_a_killed_servo_process_leaves_the_vehicle_holding_and_the_run_failed(hallway, autopilot: str) -> None:
-    from conftest import run_flight
-
     async def scenario(flight: Flight) -> None:
         servo = flight.service.servo
         assert servo is not None and getattr(servo, "pid", None)
