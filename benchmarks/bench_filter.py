@@ -284,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
         ids = f.barriers.all_ids
         t0 = time.perf_counter_ns()
         record = np.empty(6 * ids.shape[0])
-        fill_rows(pos, vel, u_ref, settings, f._kinds, f._data, ids, 0.0, record, f._stage)
+        fill_rows(pos, vel, u_ref, settings, f._kinds, f._data, ids, 0.0, record, f._stage, f._field)
         kernel.append(time.perf_counter_ns() - t0)
     force_t = []
     for _pos, vel, u_ref in qp_states[:20000]:
@@ -398,6 +398,29 @@ def main(argv: list[str] | None = None) -> int:
     paper_p99 = size_rows[0][2]
     p99_big = size_rows[-1][2]
     print(f"  p99 at {size_rows[-1][0]} obstacles / paper map p99 {p99_big / paper_p99:6.2f}   (<= 2)")
+
+    from companion.gridmaps import as_grid_map
+
+    grid_map = as_grid_map(hallway, 0.05)
+    fg, fp = CBFFilter(grid_map, core), CBFFilter(hallway, core)
+    st = random_states(hallway, per_size, seed=3, core=core)
+    st = [s for s in st if grid_map.clearance(s[0]) > 0.0]  # the same free space, both maps
+    time_full_step(fg, st[:500], core)
+    time_full_step(fp, st[:500], core)
+    gc.collect()
+    gc.freeze()
+    rounds_g: list[int] = []
+    rounds_p: list[int] = []
+    for k in range(4):  # interleaved, so that a noisy spell hits both
+        chunk = st[k::4]
+        rounds_p += time_full_step(fp, chunk, core)[0]
+        rounds_g += time_full_step(fg, chunk, core)[0]
+    gp50, gp99 = pct(rounds_p)
+    gg50, gg99 = pct(rounds_g)
+    print(f"occupancy-grid map (paper_hallway rasterised at 5 cm, {len(st)} states, interleaved):")
+    print(f"  paper map (analytic)   p50 {gp50:8.1f}  p99 {gp99:8.1f}")
+    print(f"  grid map (B-spline SDF) p50 {gg50:7.1f}  p99 {gg99:8.1f}")
+    print(f"  grid / paper map p99 {gg99 / gp99:6.2f}   (<= 2)")
     return 0
 
 

@@ -43,11 +43,15 @@ import math
 import numpy as np
 from numba import njit
 
+from companion.occupancy import grid_barrier
+
 __all__ = [
     "KIND_CIRCLE",
+    "KIND_GRID",
     "KIND_RECTANGLE",
     "KIND_WALL",
     "LOG_T_CAP",
+    "NO_FIELD",
     "add_violated_rows",
     "assemble_rows",
     "circle_barrier",
@@ -61,6 +65,10 @@ __all__ = [
 KIND_WALL = 0
 KIND_RECTANGLE = 1
 KIND_CIRCLE = 2
+KIND_GRID = 3  #: an occupancy grid's signed distance (:mod:`companion.occupancy`); data = origin n, e, resolution
+
+#: The distance field of a map without an occupancy grid.
+NO_FIELD = np.zeros((0, 0))
 
 #: ln of the super-ellipse sum beyond which the barrier continues logarithmically.
 LOG_T_CAP = 345.0  # T_c = e^345 ~ 1e150
@@ -161,13 +169,16 @@ def rectangle_barrier(
 
 @njit(cache=True)
 def evaluate_barrier(
-    kind: int, x: float, y: float, data: np.ndarray, r_e: float
+    kind: int, x: float, y: float, data: np.ndarray, r_e: float, field: np.ndarray
 ) -> tuple[float, float, float, float, float, float]:
-    """Dispatch on kind; ``data`` is one row of the packed obstacle table (see BarrierSet)."""
+    """Dispatch on kind; ``data`` is one row of the packed obstacle table (see BarrierSet),
+    ``field`` the map's distance field (a (0, 0) array when it has none)."""
     if kind == KIND_WALL:
         return wall_barrier(x, y, data[0], data[1], data[2], r_e)
     if kind == KIND_CIRCLE:
         return circle_barrier(x, y, data[0], data[1], data[2], r_e)
+    if kind == KIND_GRID:
+        return grid_barrier(x, y, field, data[0], data[1], data[2], r_e)
     return rectangle_barrier(x, y, data[0], data[1], data[2], data[3], data[4], data[5], r_e)
 
 
@@ -183,6 +194,7 @@ def fill_rows(
     a_min: float,
     record: np.ndarray,
     stage: np.ndarray,
+    field: np.ndarray,
 ) -> tuple[int, int, float]:
     """Evaluate the candidate barriers and build the CBF rows that can bind, in place (numba).
 
@@ -226,7 +238,7 @@ def fill_rows(
     m = 0
     for k in range(n):
         i = candidates[k]
-        b, gx, gy, hxx, hxy, hyy = evaluate_barrier(kinds[i], px, py, data[i], r_e)
+        b, gx, gy, hxx, hxy, hyy = evaluate_barrier(kinds[i], px, py, data[i], r_e, field)
         record[4 * n + k] = b
         record[5 * n + k] = i
         gn = math.hypot(gx, gy)
@@ -270,14 +282,16 @@ def assemble_rows(
     data: np.ndarray,
     candidates: np.ndarray,
     a_min: float = 0.0,
+    field: np.ndarray | None = None,
 ) -> tuple[int, float, np.ndarray, np.ndarray]:
     """:func:`fill_rows` with its results as new arrays: ``(code, a_bind, rows, barriers)``,
     rows (4, m) as in ``fill_rows``, barriers (k, 2): value and id of each candidate."""
     n = candidates.shape[0]
     record = np.empty(6 * n)
     code, m, a_bind = fill_rows(
-        position, velocity, u_ref, settings, kinds, data, candidates, a_min, record, np.empty(2)
-    )
+        position, velocity, u_ref, settings, kinds, data, candidates, a_min, record, np.empty(2),
+        NO_FIELD if field is None else field,
+    )  # fmt: skip
     if code < 0:
         return code, a_bind, np.empty((4, 0)), np.empty((0, 2))
     return code, a_bind, record[: 4 * m].reshape(4, m).copy(), record[4 * n : 6 * n].reshape(2, n).T.copy()

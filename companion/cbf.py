@@ -39,8 +39,10 @@ import numpy as np
 
 from companion.barriers import (
     KIND_CIRCLE,
+    KIND_GRID,
     KIND_RECTANGLE,
     KIND_WALL,
+    NO_FIELD,
     add_violated_rows,
     assemble_rows,
     fill_rows,
@@ -164,7 +166,11 @@ class BarrierSet:
     def __init__(self, m: Map, radius_m: float) -> None:
         walls = m.all_walls()
         self.radius_m = float(radius_m)
-        n_w, n_r, n_c = len(walls), len(m.rectangles), len(m.circles)
+        grid = m.grid
+        #: the occupancy grid's distance field (kernels read it for the grid row), or an empty one
+        self.field = grid.values if grid is not None else NO_FIELD
+        n_g = 1 if grid is not None else 0
+        n_w, n_r, n_c = len(walls) + n_g, len(m.rectangles), len(m.circles)
         count = n_w + n_r + n_c
         self.kinds = np.empty(count, dtype=np.int64)
         self.data = np.zeros((count, 6))
@@ -173,6 +179,11 @@ class BarrierSet:
             self.kinds[i] = KIND_WALL
             self.data[i, :3] = (w.normal[0], w.normal[1], w.offset)
             self.names.append(f"wall:{w.name or i}")
+        if grid is not None:  # one barrier, always evaluated, as a wall is
+            i = len(walls)
+            self.kinds[i] = KIND_GRID
+            self.data[i, :3] = grid.meta
+            self.names.append(f"grid:{m.grid_source or 'occupancy'}")
         for j, r in enumerate(m.rectangles):
             i = n_w + j
             self.kinds[i] = KIND_RECTANGLE
@@ -249,6 +260,7 @@ class CBFFilter:
         self._z = np.zeros(_DIRECT_ROWS + 1)
         self._kinds = self.barriers.kinds
         self._data = self.barriers.data
+        self._field = self.barriers.field
         self._exhaustive = self.barriers.exhaustive
         self._all_ids = self.barriers.all_ids
         self._qp: dict[int, PiqpDense] = {}
@@ -290,7 +302,9 @@ class CBFFilter:
         pos = np.asarray(position, dtype=np.float64)
         zero = np.zeros(2)
         ids = self.barriers.all_ids
-        _, _, _, table = assemble_rows(pos, zero, zero, self._settings, self._kinds, self._data, ids, math.inf)
+        _, _, _, table = assemble_rows(
+            pos, zero, zero, self._settings, self._kinds, self._data, ids, math.inf, self._field
+        )
         values: np.ndarray = table[:, 0]
         return values
 
@@ -318,7 +332,9 @@ class CBFFilter:
             ids, a_min = self._candidates(position, velocity, u_ref, 0.0), 0.0
         else:
             ids, a_min = self.barriers.all_ids, math.inf
-        code, _, rows, _ = assemble_rows(position, velocity, u_ref, self._settings, self._kinds, self._data, ids, a_min)
+        code, _, rows, _ = assemble_rows(
+            position, velocity, u_ref, self._settings, self._kinds, self._data, ids, a_min, self._field
+        )
         if code < 0:
             raise ValueError("position, velocity and u_ref must be finite")
         problem = Problem(self._eye, -u_ref[:2], rows[:2].T.copy(), rows[2].copy(), self._lb, self._ub)
@@ -347,7 +363,8 @@ class CBFFilter:
         k = ids.shape[0]
         record = _empty(6 * k)
         violated, m, a_bind = fill_rows(
-            position, velocity, u_ref, self._settings, self._kinds, self._data, ids, 0.0, record, self._stage
+            position, velocity, u_ref, self._settings, self._kinds, self._data, ids, 0.0, record, self._stage,
+            self._field,
         )
         if violated == 0 and self._lb is None:
             # u_ref satisfies every row: it is the QP's solution, no solve needed.
@@ -416,7 +433,8 @@ class CBFFilter:
             k = ids.shape[0]
             record = np.empty(6 * k)
             violated, m, a_bind = fill_rows(
-                position, velocity, u_ref, self._settings, self._kinds, self._data, ids, a_min, record, self._stage
+                position, velocity, u_ref, self._settings, self._kinds, self._data, ids, a_min, record, self._stage,
+                self._field,
             )
             if violated == 0 and self._within_bounds(u_ref):
                 result = FilterResult(u_ref[:2], u_ref[:2], FilterStatus.UNCONSTRAINED, record, m, k)

@@ -7,6 +7,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+from companion.errors import MapError
 from companion.maps import Map, available_maps, load_map
 
 
@@ -15,13 +16,18 @@ def register(subparsers: Any) -> None:
     sub = parser.add_subparsers(dest="maps_command", required=True, metavar="ACTION")
     p_list = sub.add_parser("list", help="names of the shipped maps")
     p_list.set_defaults(func=_list)
-    p_check = sub.add_parser("check", help="validate a map file or shipped name")
-    p_check.add_argument("map", nargs="+", help="file path or shipped map name")
+    p_check = sub.add_parser("check", help="validate a map (TOML, or a map_server YAML occupancy grid)")
+    p_check.add_argument("map", nargs="+", help="file path, shipped map name, or occupancy-grid .yaml")
     p_check.set_defaults(func=_check)
     p_show = sub.add_parser("show", help="draw a map, its barrier zero sets, start and targets")
     p_show.add_argument("map", help="file path or shipped map name")
     p_show.add_argument("--out", required=True, type=Path, help="output image (PNG, SVG or PDF)")
     p_show.set_defaults(func=_show)
+    p_raster = sub.add_parser("rasterise", help="write a map as a map_server occupancy grid (YAML + PGM)")
+    p_raster.add_argument("map", help="file path or shipped map name")
+    p_raster.add_argument("--resolution", type=float, default=0.05, help="cell size (m), default 0.05")
+    p_raster.add_argument("--out", required=True, type=Path, help="the YAML file to write (the PGM goes beside it)")
+    p_raster.set_defaults(func=_rasterise)
 
 
 def _list(args: argparse.Namespace) -> int:
@@ -33,11 +39,37 @@ def _list(args: argparse.Namespace) -> int:
 
 def _check(args: argparse.Namespace) -> int:
     for item in args.map:
+        if str(item).endswith((".yaml", ".yml")):
+            from companion.gridmaps import load_grid_map
+
+            g = load_grid_map(item)
+            rows, cols = g.occupied.shape
+            try:
+                g.distance_field()
+            except ValueError as exc:
+                raise MapError(str(item), "", "image", str(exc)) from None
+            n0, n1, e0, e1 = g.extent
+            print(
+                f"{g.source}: ok ({cols} x {rows} cells of {g.resolution:g} m: north {n0:g}..{n1:g}, east "
+                f"{e0:g}..{e1:g} m; {g.free_cells} free, {g.occupied_cells} occupied, {g.unknown_cells} unknown)"
+            )
+            continue
         m = load_map(item)
         print(
             f"{m.source}: ok ({len(m.all_walls())} walls, {len(m.rectangles)} boxes, {len(m.circles)} pillars, "
-            f"{len(m.targets)} targets, vehicle radius {m.vehicle_radius_m:g} m, altitude {m.altitude_m:g} m)"
+            f"{len(m.targets)} targets, vehicle radius {m.vehicle_radius_m:g} m, altitude {m.altitude_m:g} m"
+            + (f", occupancy grid {m.grid_source})" if m.grid is not None else ")")
         )
+    return 0
+
+
+def _rasterise(args: argparse.Namespace) -> int:
+    from companion.gridmaps import rasterise, save_grid_map
+
+    m = load_map(args.map)
+    image, origin = rasterise(m, args.resolution)
+    save_grid_map(args.out, image, args.resolution, origin)
+    print(f"wrote {args.out} and {args.out.with_suffix('.pgm')} ({image.shape[1]} x {image.shape[0]} cells)")
     return 0
 
 
@@ -77,6 +109,18 @@ def draw_map(m: Map, out: Path) -> None:
                 closed=True, fill=False, edgecolor="tab:red", linestyle="--", linewidth=1,
             )
         )  # fmt: skip
+    if m.grid is not None:  # the grid's obstacles, and the barrier's zero set (distance = r)
+        import numpy as np
+
+        field = m.grid
+        rows, cols = field.values.shape
+        east = field.origin_e + np.arange(cols) * field.resolution
+        north = field.origin_n + np.arange(rows) * field.resolution
+        ax.contourf(east, north, field.values, levels=[-1e9, 0.0], colors=["0.6"])
+        ax.contour(east, north, field.values, levels=[r], colors=["tab:red"], linestyles="--", linewidths=1)
+        if m.boundary is None:
+            ax.set_xlim(east[0], east[-1])
+            ax.set_ylim(north[0], north[-1])
     many = m.obstacle_count > 500
     for rect in m.rectangles:
         c, s = math.cos(rect.yaw), math.sin(rect.yaw)
@@ -105,7 +149,7 @@ def draw_map(m: Map, out: Path) -> None:
         pad = 0.5
         ax.set_xlim(b.east_min - pad, b.east_max + pad)
         ax.set_ylim(b.north_min - pad, b.north_max + pad)
-    else:
+    elif m.grid is None:
         ax.autoscale_view()
     ax.set_aspect("equal")
     ax.set_xlabel("east (m)")

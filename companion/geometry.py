@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -49,6 +49,8 @@ class MapGeometry:
         circle_radii: np.ndarray,
         labels: dict[str, list[str]] | None = None,
     ) -> None:
+        self.grid: Any = None  #: an occupancy grid's DistanceField (its smoothed distance counts too)
+        self.grid_label = ""
         self.wall_normals = wall_normals.reshape(-1, 2)
         self.wall_offsets = wall_offsets.reshape(-1)
         self.rect_centers = rect_centers.reshape(-1, 2)
@@ -62,7 +64,7 @@ class MapGeometry:
     @classmethod
     def from_map(cls, m: Map) -> MapGeometry:
         walls = m.all_walls()
-        return cls(
+        geometry = cls(
             np.array([w.normal for w in walls], dtype=float),
             np.array([w.offset for w in walls], dtype=float),
             np.array([r.center for r in m.rectangles], dtype=float),
@@ -76,6 +78,9 @@ class MapGeometry:
                 "circle": [c.name or f"circles[{i}]" for i, c in enumerate(m.circles)],
             },
         )
+        geometry.grid = m.grid
+        geometry.grid_label = f"occupancy grid {m.grid_source}" if m.grid is not None else ""
+        return geometry
 
     def wall_distances(self, point: np.ndarray) -> np.ndarray:
         """Signed distance to each wall (m, positive on the safe side)."""
@@ -146,6 +151,12 @@ class MapGeometry:
             i = int(np.argmin(dist))
             if dist[i] < best.distance:
                 best = Contact(float(dist[i]), normal[i].copy(), kind, i, self._label(kind, i))
+        if self.grid is not None:
+            d, gx, gy, _, _, _ = self.grid.barrier(float(point[0]), float(point[1]), 0.0)
+            if d < best.distance:
+                g = float(np.hypot(gx, gy))
+                normal = np.array((gx / g, gy / g)) if g > 1e-12 else np.array([1.0, 0.0])
+                best = Contact(float(d), normal, "grid", 0, self.grid_label)
         return best
 
     def _label(self, kind: str, index: int) -> str:

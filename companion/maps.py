@@ -178,6 +178,8 @@ class Map:
     rectangles: tuple[Rectangle, ...] = ()
     circles: tuple[Circle, ...] = ()
     description: str = ""
+    grid: Any = None  #: an occupancy grid's :class:`~companion.occupancy.DistanceField` (``[grid]``), or None
+    grid_source: str = ""  #: the grid's YAML file
     _cache: dict[str, Any] = field(default_factory=dict, compare=False, repr=False)
 
     def all_walls(self) -> tuple[HalfPlane, ...]:
@@ -221,7 +223,12 @@ _TOP_KEYS = {
     "start",
     "targets",
     "generator",
+    "grid",
 }
+
+
+def _shipped_dir() -> Path:
+    return Path(str(resources.files("hallway_maps")))
 
 
 def available_maps() -> list[str]:
@@ -427,6 +434,25 @@ def parse_map(data: Mapping[str, Any], *, source: str = "<map>", default_name: s
         rectangles.extend(new_rects)
         circles.extend(new_circles)
 
+    grid = None
+    grid_source = ""
+    if "grid" in data:
+        from companion.gridmaps import load_grid_map
+
+        rgd = _Reader(source, "grid", data["grid"], {"yaml", "unknown"})
+        relative = rgd.text("yaml")
+        if not relative:
+            raise rgd.fail("yaml", "the occupancy grid's YAML file is required")
+        grid_path = Path(relative)
+        if not grid_path.is_absolute():
+            grid_path = (Path(source).parent if Path(source).is_file() else _shipped_dir()) / grid_path
+        loaded = load_grid_map(grid_path, unknown=rgd.text("unknown", "occupied"))
+        try:
+            grid = loaded.distance_field()
+        except ValueError as exc:
+            raise MapError(str(grid_path), "", "image", str(exc)) from None
+        grid_source = str(grid_path)
+
     result = Map(
         name=name,
         source=source,
@@ -439,6 +465,8 @@ def parse_map(data: Mapping[str, Any], *, source: str = "<map>", default_name: s
         rectangles=tuple(rectangles),
         circles=tuple(circles),
         description=description,
+        grid=grid,
+        grid_source=grid_source,
     )
     _check_placement(result)
     return result

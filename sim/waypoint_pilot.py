@@ -55,23 +55,34 @@ def clearance_grid(m: Map, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
         best = np.minimum(best, outside + np.minimum(np.maximum(qx, qy), 0.0))
     for circle in m.circles:
         best = np.minimum(best, np.hypot(gx - circle.center[0], gy - circle.center[1]) - circle.radius)
+    if m.grid is not None:  # an occupancy grid: its smoothed distance
+        field = m.grid
+        grid = np.array([[field.distance(float(x), float(y)) for y in ys] for x in xs])
+        best = np.minimum(best, grid)
     return best
 
 
 def plan_path(m: Map, start: np.ndarray, goal: np.ndarray, *, cell: float = 0.1, keep_out: float = 0.15) -> np.ndarray:
     """Waypoints (k, 2) from ``start`` to ``goal`` through free space, favouring clearance."""
-    assert m.boundary is not None, "the pilot needs a bounded map"
-    b = m.boundary
-    nx = math.ceil((b.north_max - b.north_min) / cell) + 1
-    ny = math.ceil((b.east_max - b.east_min) / cell) + 1
-    xs = b.north_min + np.arange(nx) * cell
-    ys = b.east_min + np.arange(ny) * cell
+    if m.boundary is not None:
+        b = m.boundary
+        north_min, north_max, east_min, east_max = b.north_min, b.north_max, b.east_min, b.east_max
+    else:
+        assert m.grid is not None, "the pilot needs a bounded map (a boundary or an occupancy grid)"
+        rows, cols = m.grid.values.shape
+        north_min, east_min = m.grid.origin_n, m.grid.origin_e
+        north_max = north_min + (rows - 1) * m.grid.resolution
+        east_max = east_min + (cols - 1) * m.grid.resolution
+    nx = math.ceil((north_max - north_min) / cell) + 1
+    ny = math.ceil((east_max - east_min) / cell) + 1
+    xs = north_min + np.arange(nx) * cell
+    ys = east_min + np.arange(ny) * cell
     clearance = clearance_grid(m, xs, ys) - m.vehicle_radius_m
     free = clearance > keep_out
 
     def cell_of(p: np.ndarray) -> tuple[int, int]:
-        i = round((p[0] - b.north_min) / cell)
-        j = round((p[1] - b.east_min) / cell)
+        i = round((p[0] - north_min) / cell)
+        j = round((p[1] - east_min) / cell)
         return min(max(i, 0), nx - 1), min(max(j, 0), ny - 1)
 
     s, g = cell_of(start), cell_of(goal)

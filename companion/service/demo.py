@@ -113,6 +113,7 @@ async def run_demo(
     vehicle_url: str | None = None,
     truth: Any = None,
     vision: Any = None,
+    world: Map | None = None,
 ) -> DemoResult:
     """Fly one demo flight; returns when the pilot has reached every target (or timeout).
 
@@ -121,12 +122,15 @@ async def run_demo(
     emulator`` process, as a flight controller is on a real vehicle (crash and contact are
     then not reported). ``vehicle_url``: fly this external autopilot instead (MAVSDK URL);
     ``truth``: a :class:`sim.sitl.TruthSource` for its simulator's ground truth; ``vision``:
-    a :class:`sim.sitl.VisionBridge` fed from that truth (PX4 SIH flown on external vision)."""
+    a :class:`sim.sitl.VisionBridge` fed from that truth (PX4 SIH flown on external vision).
+    ``world``: the built-in vehicle flies in this map, and contact is judged in it, while the
+    service and the pilot use ``map`` (e.g. the world's rasterised occupancy grid)."""
     from drivers import create_device
     from sim.waypoint_pilot import PilotView, WaypointPilot
 
     cfg = config or ServiceConfig()
     m = map or load_map(cfg.map)
+    truth_map = world or m
     state_dir = None
     if cfg.placement.state_file == _DEFAULT_STATE_FILE:  # a demo does not write /var/lib
         state_dir = tempfile.TemporaryDirectory(prefix="haptic-cbf-demo-")
@@ -141,13 +145,13 @@ async def run_demo(
         vehicle_url = f"udpin://127.0.0.1:{port}"
         if emulator_process:
             process = subprocess.Popen(
-                [sys.executable, "-m", "sim.cli", "emulator", "--map", str(m.source), "--fixed-altitude",
+                [sys.executable, "-m", "sim.cli", "emulator", "--map", str(truth_map.source), "--fixed-altitude",
                  "--connect", f"udp://127.0.0.1:{port}"],
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=_die_with_parent,
             )  # fmt: skip
         else:
             base = emulator_config or EmulatorConfig(fixed_altitude=True)
-            emulator = Emulator(replace(base, map=m), connect=[f"udp://127.0.0.1:{port}"])
+            emulator = Emulator(replace(base, map=truth_map), connect=[f"udp://127.0.0.1:{port}"])
             emulator.start()
         if cfg.vehicle.estimator_settle_s is None:
             # the built-in vehicle's estimator is steady from the start (PX4 SIH's GNSS-grade
@@ -268,7 +272,9 @@ async def run_demo(
         result.crashed = bool(state.crashed)
         result.contact_time_s = float(state.contact_time)
         truth_xy = result.ground_truth[:, 1:3]
-        result.min_clearance_truth = float(_clearances(m, truth_xy[::5], radius).min()) if len(truth_xy) else math.nan
+        result.min_clearance_truth = (
+            float(_clearances(truth_map, truth_xy[::5], radius).min()) if len(truth_xy) else math.nan
+        )
         result.truth = "emulator"
         result.emulator = emulator
         emulator.close()

@@ -178,11 +178,13 @@ def test_fill_rows_layout_matches_a_direct_evaluation(states) -> None:
         n = ids.shape[0]
         record = np.full(6 * n + 3, np.nan)  # a longer buffer: the tail must stay untouched
         stage = np.full(2 + 3 * 8, np.nan)
-        code, rows_m, a_bind = fill_rows(pos, vel, u_ref, f._settings, f._kinds, f._data, ids, 0.0, record, stage)
+        code, rows_m, a_bind = fill_rows(
+            pos, vel, u_ref, f._settings, f._kinds, f._data, ids, 0.0, record, stage, f._field
+        )
         assert a_bind == pytest.approx(max(cull, np.hypot(*u_ref)))
         expected = []
         for i in ids:
-            b, gx, gy, hxx, hxy, hyy = evaluate_barrier(f._kinds[i], pos[0], pos[1], f._data[i], r_e)
+            b, gx, gy, hxx, hxy, hyy = evaluate_barrier(f._kinds[i], pos[0], pos[1], f._data[i], r_e, f._field)
             gn = np.hypot(gx, gy)
             vhv = hxx * vel[0] ** 2 + 2 * hxy * vel[0] * vel[1] + hyy * vel[1] ** 2
             rhs = (-vhv - 2 * p * (gx * vel[0] + gy * vel[1]) - p * p * b) / gn
@@ -205,7 +207,7 @@ def test_fill_rows_layout_matches_a_direct_evaluation(states) -> None:
 
 
 def test_fill_rows_reports_non_finite_input() -> None:
-    from companion.barriers import KIND_WALL, fill_rows
+    from companion.barriers import KIND_WALL, NO_FIELD, fill_rows
 
     kinds = np.array([KIND_WALL])
     data = np.array([[1.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
@@ -213,5 +215,5 @@ def test_fill_rows_reports_non_finite_input() -> None:
     ok = np.array([1.0, 0.0])
     bad = np.array([np.nan, 0.0])
     for args in ((bad, ok, ok), (ok, bad, ok), (ok, ok, bad)):
-        code, m, _ = fill_rows(*args, settings, kinds, data, np.array([0]), 0.0, np.empty(6), np.empty(2))
+        code, m, _ = fill_rows(*args, settings, kinds, data, np.array([0]), 0.0, np.empty(6), np.empty(2), NO_FIELD)
         assert (code, m) == (-1, 0)

@@ -71,3 +71,30 @@ def test_the_same_push_without_the_filter_hits_the_wall(hallway) -> None:
     contact = flight.column("in_contact").max() > 0 or flight.column("crashed").max() > 0
     assert contact
     assert np.min(flight.column("clearance")) <= 0.0 + 1e-6
+
+
+def test_the_demo_flies_the_rasterised_hallway_as_an_occupancy_grid(hallway, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Issue 13: the paper's hallway rasterised at 5 cm (map_server YAML + PGM) is all the
+    service and the pilot know; the emulator flies the analytic hallway, and contact is
+    judged there."""
+    from companion.gridmaps import rasterise, save_grid_map
+    from companion.maps import load_map
+
+    image, origin = rasterise(hallway, 0.05)
+    save_grid_map(tmp_path / "hallway.yaml", image, 0.05, origin)
+    targets = "".join(
+        f"[[targets]]\nposition = [{t.position[0]}, {t.position[1]}]\nradius = {t.radius}\n" for t in hallway.targets
+    )
+    (tmp_path / "grid.toml").write_text(
+        f'name = "grid_hallway"\naltitude_m = {hallway.altitude_m}\nvehicle_radius_m = {hallway.vehicle_radius_m}\n'
+        f'[grid]\nyaml = "hallway.yaml"\n[start]\nnorth = {hallway.start.north}\neast = {hallway.start.east}\n'
+        + targets
+    )
+    grid = load_map(tmp_path / "grid.toml")
+    assert grid.grid is not None and not grid.rectangles and not grid.all_walls()
+    result = asyncio.run(run_demo(ServiceConfig(), map=grid, world=hallway, timeout_s=200.0))
+    print(result.summary())
+    assert result.report.exit_code == 0, result.report.reason
+    assert result.targets_reached == [0, 1, 2, 3, 4]
+    assert not result.crashed and result.contact_time_s == 0.0
+    assert result.min_clearance_truth > 0.0  # in the analytic hallway
