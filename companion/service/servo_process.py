@@ -89,12 +89,18 @@ class SharedSlot:
         if buffer is None:
             buffer = multiprocessing.RawArray(ctypes.c_uint8, _HEADER_BYTES + capacity)
         self.buffer = buffer
-        self._view = memoryview(self.buffer).cast("B")
+        self._base = memoryview(self.buffer)
+        self._view = self._base.cast("B")
         self.capacity = len(self._view) - _HEADER_BYTES
         self._write_seq = 0
         self._read_seq = 0
         self.value: Any = None  #: the reader's latest good value (None before the first)
         self.torn_reads = 0  #: reads that stayed torn after every retry (the previous value stood)
+
+    def close(self) -> None:
+        """Let go of the buffer (a shared_memory block can then be closed)."""
+        self._view.release()
+        self._base.release()
 
     def write(self, value: Any) -> None:
         """Publish ``value`` (picklable, at most :attr:`capacity` bytes pickled)."""
