@@ -91,6 +91,9 @@ class SharedSlot:
         self.buffer = buffer
         self._base = memoryview(self.buffer)
         self._view = self._base.cast("B")
+        # the sequence as one aligned 8-byte word, stored and loaded whole (struct packs byte
+        # by byte, after zeroing: a racing reader then saw sequences that were never written)
+        self._seq: Any = np.frombuffer(self._view, dtype=np.uint64, count=1)
         self.capacity = len(self._view) - _HEADER_BYTES
         self._write_seq = 0
         self._read_seq = 0
@@ -99,6 +102,7 @@ class SharedSlot:
 
     def close(self) -> None:
         """Let go of the buffer (a shared_memory block can then be closed)."""
+        self._seq = None
         self._view.release()
         self._base.release()
 
@@ -110,17 +114,19 @@ class SharedSlot:
             raise ValueError(f"shared slot: a {n}-byte value does not fit in {self.capacity} bytes")
         view = self._view
         seq = self._write_seq + 1
-        _SEQ.pack_into(view, 0, seq)  # odd: a write is under way
+        word = self._seq
+        word[0] = seq  # odd: a write is under way
         view[_HEADER_BYTES : _HEADER_BYTES + n] = data
         _LEN_CRC.pack_into(view, _SEQ.size, n, zlib.crc32(data))
-        _SEQ.pack_into(view, 0, seq + 1)
+        word[0] = seq + 1
         self._write_seq = seq + 1
 
     def read(self) -> bool:
         """Refresh :attr:`value` from the slot; True if a newer value was read."""
         view = self._view
+        word = self._seq
         for _ in range(_READ_TRIES):
-            seq = _SEQ.unpack_from(view, 0)[0]
+            seq = int(word[0])
             if seq == self._read_seq:
                 return False
             if seq & 1:
@@ -129,7 +135,7 @@ class SharedSlot:
             if n > self.capacity:
                 continue
             data = bytes(view[_HEADER_BYTES : _HEADER_BYTES + n])
-            if _SEQ.unpack_from(view, 0)[0] != seq or zlib.crc32(data) != crc:
+            if int(word[0]) != seq or zlib.crc32(data) != crc:
                 continue
             self.value = pickle.loads(data)
             self._read_seq = seq

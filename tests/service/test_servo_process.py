@@ -83,15 +83,14 @@ def test_a_reader_in_another_process_never_sees_a_torn_value() -> None:
             if slot.read():
                 i, j, text = slot.value
                 assert j == 2 * i and len(text) == i % 200  # consistent
-                assert i >= last  # never older than the last value read (a repeat is possible: see below)
+                assert i > last  # never the same or an older value again
                 repeats += i == last
                 last, seen = i, seen + 1
             elif finished:
                 break
         assert writer.wait(10.0) == 0
-        # The sequence is packed and read byte by byte (struct), so a read that races a write
-        # can see a sequence that is neither; the CRC still guards the payload, and the only
-        # effect is the latest value delivered twice, which every reader of the slot tolerates.
+        # (with the sequence packed by struct, which zeroes then writes byte by byte, a racing
+        # read saw sequences that were never written and delivered the latest value twice)
         print(f"{seen} values read while 100000 were written; {slot.torn_reads} reads stayed torn, "
               f"{repeats} repeated")  # fmt: skip
         assert last == 100_000 and seen > 100
