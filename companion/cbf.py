@@ -43,13 +43,12 @@ from companion.barriers import (
     KIND_RECTANGLE,
     KIND_WALL,
     NO_FIELD,
-    add_violated_rows,
     assemble_rows,
     fill_rows,
 )
 from companion.maps import Map
 from companion.params import CBFParams, CoreParams
-from companion.qp.exact2d import solve_record
+from companion.qp.exact2d import solve_record, solve_working_set
 from companion.qp.piqp_adapter import PiqpDense
 from companion.qp.problem import Problem
 from companion.spatial import ObstacleGrid
@@ -163,7 +162,7 @@ class BarrierSet:
     Ids: walls first, then rectangles, then circles, in map order; ``names[id]``.
     """
 
-    def __init__(self, m: Map, radius_m: float) -> None:
+    def __init__(self, m: Map, radius_m: float, *, sensor_capacity: int = 0) -> None:
         walls = m.all_walls()
         self.radius_m = float(radius_m)
         grid = m.grid
@@ -172,8 +171,11 @@ class BarrierSet:
         n_g = 1 if grid is not None else 0
         n_w, n_r, n_c = len(walls) + n_g, len(m.rectangles), len(m.circles)
         count = n_w + n_r + n_c
-        self.kinds = np.empty(count, dtype=np.int64)
-        self.data = np.zeros((count, 6))
+        #: map barriers; sensor discs (pillars, KIND_CIRCLE) follow at ids count, count + 1, ...
+        self.map_count = count
+        self.sensor_capacity = int(sensor_capacity)
+        self.kinds = np.full(count + self.sensor_capacity, KIND_CIRCLE, dtype=np.int64)
+        self.data = np.zeros((count + self.sensor_capacity, 6))
         self.names: list[str] = []
         for i, w in enumerate(walls):
             self.kinds[i] = KIND_WALL
@@ -194,6 +196,7 @@ class BarrierSet:
             self.kinds[i] = KIND_CIRCLE
             self.data[i, :3] = (c.center[0], c.center[1], c.radius)
             self.names.append(f"circle:{c.name or j}")
+        self.names.extend(f"sensor:{k}" for k in range(self.sensor_capacity))
         self.wall_ids = np.arange(n_w, dtype=np.int64)
         self.obstacle_ids = np.arange(n_w, count, dtype=np.int64)
         self.all_ids = np.arange(count, dtype=np.int64)
@@ -220,7 +223,7 @@ class BarrierSet:
         self._n_walls = n_w
 
     def __len__(self) -> int:
-        return len(self.kinds)
+        return self.map_count
 
     def candidates(self, px: float, py: float, reach: float, margin: float = 0.0) -> np.ndarray:
         """Ids that may bind: all walls plus each obstacle whose centre is within
@@ -241,7 +244,9 @@ class CBFFilter:
     components of position and velocity are used (fixed flight altitude).
     """
 
-    def __init__(self, map: Map, params: CoreParams | CBFParams | None = None) -> None:
+    def __init__(
+        self, map: Map, params: CoreParams | CBFParams | None = None, *, sensor_capacity: int = 0
+    ) -> None:
         if isinstance(params, CoreParams):
             cbf, radius = params.cbf, params.vehicle_radius_m
         else:
@@ -249,7 +254,7 @@ class CBFFilter:
         self.map = map
         self.params: CBFParams = cbf
         self.radius_m = float(radius if radius is not None else map.vehicle_radius_m)
-        self.barriers = BarrierSet(map, self.radius_m)
+        self.barriers = BarrierSet(map, self.radius_m, sensor_capacity=sensor_capacity)
         self._r_e = self.radius_m + cbf.margin_m
         self._extra_margin = 0.0
         self._settings = np.array((cbf.p, cbf.cull_accel, self._r_e))
@@ -263,6 +268,15 @@ class CBFFilter:
         self._field = self.barriers.field
         self._exhaustive = self.barriers.exhaustive
         self._all_ids = self.barriers.all_ids
+        n_map = self.barriers.map_count
+        #: ids of the map's barriers and every sensor slot; the live ones are a prefix
+        self._id_range = np.arange(n_map + self.barriers.sensor_capacity, dtype=np.int64)
+        self._sensor_ids = self._id_range[n_map:n_map]
+        self.sensor_overflow = 0  #: sensor discs left out because they exceeded the capacity
+        # the working-set solver's work space (grown on demand)
+        self._ws_in = np.empty(0, dtype=np.bool_)
+        self._ws_scratch = np.empty(0)
+        self._ws_z = np.empty(0)
         self._qp: dict[int, PiqpDense] = {}
         self._qp_slack: dict[int, PiqpDense] = {}
         self._eye = np.eye(2)
@@ -278,7 +292,8 @@ class CBFFilter:
             self._lb3 = np.array([-lim, -lim, 0.0])
             self._ub3 = np.array([lim, lim, np.inf])
         # Direct solves (no acceleration box, 0 < m < _direct_rows): the exact solver on the record.
-        self._direct_rows = min(_DIRECT_ROWS, len(self.barriers)) + 1 if self._lb is None else 0
+        total = n_map + self.barriers.sensor_capacity
+        self._direct_rows = min(_DIRECT_ROWS, total) + 1 if self._lb is None else 0
 
     @property
     def extra_margin(self) -> float:
@@ -293,6 +308,27 @@ class CBFFilter:
         self._settings[2] = self._r_e + self._extra_margin
 
     @property
+    def sensor_count(self) -> int:
+        """Sensor discs in force (see :meth:`set_sensor_discs`)."""
+        return int(self._sensor_ids.shape[0])
+
+    def set_sensor_discs(self, discs: np.ndarray) -> None:
+        """Replace the sensor barriers with ``discs`` (k, 3): north, east, radius (m, map
+        frame), each a pillar. Beyond ``sensor_capacity``, the discs nearest the end of the
+        array are left out and counted in :attr:`sensor_overflow` (give the nearest first)."""
+        capacity = self.barriers.sensor_capacity
+        arr = np.asarray(discs, dtype=np.float64).reshape(-1, 3)
+        keep = arr[np.isfinite(arr).all(axis=1) & (arr[:, 2] >= 0.0)]
+        if keep.shape[0] > capacity:
+            self.sensor_overflow += keep.shape[0] - capacity
+            keep = keep[:capacity]
+        n_map = self.barriers.map_count
+        k = keep.shape[0]
+        self._data[n_map : n_map + k, :3] = keep
+        self._sensor_ids = self._id_range[n_map : n_map + k]
+        self._all_ids = self._id_range[: n_map + k]
+
+    @property
     def names(self) -> list[str]:
         """Barrier names by id."""
         return self.barriers.names
@@ -301,7 +337,7 @@ class CBFFilter:
         """Every barrier's value at ``position`` (m), indexed by id (no culling)."""
         pos = np.asarray(position, dtype=np.float64)
         zero = np.zeros(2)
-        ids = self.barriers.all_ids
+        ids = self._all_ids
         _, _, _, table = assemble_rows(
             pos, zero, zero, self._settings, self._kinds, self._data, ids, math.inf, self._field
         )
@@ -310,7 +346,7 @@ class CBFFilter:
 
     def _candidates(self, position: np.ndarray, velocity: np.ndarray, u_ref: np.ndarray, a_min: float) -> np.ndarray:
         if self._exhaustive:
-            return self.barriers.all_ids
+            return self._all_ids
         p = self.params.p
         a = max(self.params.cull_accel, math.hypot(u_ref[0], u_ref[1]), a_min)
         speed = math.hypot(velocity[0], velocity[1])
@@ -318,7 +354,10 @@ class CBFFilter:
             return self.barriers.wall_ids  # the kernel reports the bad input
         reach = (a + 2.0 * p * speed) / (p * p)
         margin = self._settings[2] - self.radius_m
-        return self.barriers.candidates(float(position[0]), float(position[1]), reach, margin)
+        ids = self.barriers.candidates(float(position[0]), float(position[1]), reach, margin)
+        if self._sensor_ids.shape[0]:
+            return np.concatenate((ids, self._sensor_ids))
+        return ids
 
     def problem(
         self, position: np.ndarray, velocity: np.ndarray, u_ref: np.ndarray, *, cull: bool = True
@@ -331,7 +370,7 @@ class CBFFilter:
         if cull:
             ids, a_min = self._candidates(position, velocity, u_ref, 0.0), 0.0
         else:
-            ids, a_min = self.barriers.all_ids, math.inf
+            ids, a_min = self._all_ids, math.inf
         code, _, rows, _ = assemble_rows(
             position, velocity, u_ref, self._settings, self._kinds, self._data, ids, a_min, self._field
         )
@@ -372,9 +411,15 @@ class CBFFilter:
             return FilterResult(ref, ref, _UNCONSTRAINED, record, m, k, 0.0, _perf_counter() - t0)
         if violated < 0:
             return self._fallback(velocity, u_ref, t0, "non-finite position, velocity or u_ref")
-        if 0 < m < self._direct_rows:  # the common case, inlined: one exact solve over all rows
+        if m > 0 and self._lb is None:  # the common case, inlined: one exact solve
             x = _empty(2)
-            if _solve_record(record, m, u_ref, x, self._z) >= 0:  # else: piqp below, as infeasible
+            if m < self._direct_rows:  # over all rows
+                code = _solve_record(record, m, u_ref, x, self._z)
+            else:  # many rows (sensor discs): over a working set
+                if self._ws_in.shape[0] < m:
+                    self._grow_work_space(m)
+                code = _solve_working_set(record, m, u_ref, x, self._ws_z, self._ws_scratch, self._ws_in)
+            if code >= 0:  # else: piqp below, as infeasible
                 x0, x1 = x.tolist()
                 if x0 * x0 + x1 * x1 <= a_bind * a_bind:
                     return FilterResult(x, u_ref[:2], _OPTIMAL, record, m, k, 0.0, _perf_counter() - t0)
@@ -399,23 +444,20 @@ class CBFFilter:
         for all. Usually one exact solve of one or two rows; piqp when a subset is infeasible.
         """
         ref = np.array(u_ref[:2], dtype=np.float64)
-        rows = record[: 4 * m].reshape(4, m)
         if self._lb is not None or m <= _DIRECT_ROWS or violated >= m:
             return self._solve_rows(ref, record, m, k, velocity)
-        in_set = np.zeros(m, dtype=np.bool_)
-        in_set[:violated] = True
-        subset = np.ascontiguousarray(rows[:, :violated])
-        z = np.empty(m)
-        for _ in range(m):
-            x = np.empty(2)
-            if _solve_record(subset.reshape(-1), subset.shape[1], ref, x, z) < 0 or not (
-                math.isfinite(x[0]) and math.isfinite(x[1])
-            ):
-                return self._solve_rows(ref, record, m, k, velocity)
-            if add_violated_rows(rows, x[0], x[1], in_set, 1e-9) == 0:
-                return FilterResult(x, ref, FilterStatus.OPTIMAL, record, m, k)
-            subset = np.ascontiguousarray(rows[:, in_set])
+        if self._ws_in.shape[0] < m:
+            self._grow_work_space(m)
+        x = np.empty(2)
+        code = solve_working_set(record, m, ref, x, self._ws_z, self._ws_scratch, self._ws_in)
+        if code >= 0 and math.isfinite(x[0]) and math.isfinite(x[1]):
+            return FilterResult(x, ref, FilterStatus.OPTIMAL, record, m, k)
         return self._solve_rows(ref, record, m, k, velocity)
+
+    def _grow_work_space(self, m: int) -> None:
+        self._ws_in = np.empty(m, dtype=np.bool_)
+        self._ws_scratch = np.empty(3 * m)
+        self._ws_z = np.empty(m)
 
     def _instance(self, m: int) -> PiqpDense:
         qp = self._qp.get(m)
@@ -501,6 +543,7 @@ _OPTIMAL = FilterStatus.OPTIMAL
 _empty = np.empty
 _perf_counter = time.perf_counter
 _solve_record = solve_record  # module-level for the hot path (the benchmark swaps it)
+_solve_working_set = solve_working_set
 
 
 def _as_vectors(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:

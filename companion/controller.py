@@ -98,15 +98,18 @@ class TeleopController:
         condition: Condition = Condition.CBF,
         mode: CommandMode = CommandMode.FEEDBACK,
         response: VelocityResponse | None = None,
+        *,
+        sensor_capacity: int = 0,
     ) -> None:
         """``response``: the vehicle's identified velocity loop (None: the ideal double
-        integrator the horizon assumes, as in the simulated study)."""
+        integrator the horizon assumes, as in the simulated study); ``sensor_capacity``:
+        how many range-sensor discs the filter can take (see ``CBFFilter.set_sensor_discs``)."""
         self.map = map
         self.params = params or CoreParams()
         self.condition = condition
         self.mode = mode
         self.response = response
-        self.filter = CBFFilter(map, self.params)
+        self.filter = CBFFilter(map, self.params, sensor_capacity=sensor_capacity)
         radius = self.params.vehicle_radius_m or map.vehicle_radius_m
         fp = self.params.force
         self.prf = PRFField(MapGeometry.from_map(map), radius, fp)
@@ -118,12 +121,13 @@ class TeleopController:
     def warm_up(self) -> None:
         """Compile the numba kernels and set up solvers now (seconds on a fresh install),
         so the first real tick of a time-critical loop does not pay for it."""
-        from companion.barriers import add_violated_rows
+        from companion.qp.exact2d import solve_working_set
 
         start = np.array((self.map.start.north, self.map.start.east))
         self.filter.solve(start, np.zeros(2), np.zeros(2))
         self.filter.solve(start, np.zeros(2), np.array((0.0, -100.0)))  # a constrained solve
-        add_violated_rows(np.zeros((4, 1)), 0.0, 0.0, np.zeros(1, dtype=np.bool_), 0.0)
+        one_row = np.array((1.0, 0.0, 1.0, 0.0))
+        solve_working_set(one_row, 1, np.zeros(2), np.empty(2), np.empty(1), np.empty(3), np.empty(1, dtype=np.bool_))
         self.prf.force(start, np.zeros(2))
 
     def step(

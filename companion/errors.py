@@ -7,6 +7,7 @@ Every error the project raises on purpose derives from :class:`HapticCbfError`::
     │   └── MapError           a map file is malformed (names the file, entry and field)
     ├── DeviceError            the haptic device failed (drivers/ refines this subtree)
     ├── LinkError              the MAVLink / MAVSDK link to the vehicle failed
+    │   └── ScanError          a range-sensor message is malformed (names the message and field)
     ├── EngageRefusedError          the service would not take off or enter offboard (the vehicle
     │                          is left on the ground or holding; the message says why)
     └── EmulatorError          the built-in vehicle emulator was misused or misconfigured
@@ -25,6 +26,7 @@ __all__ = [
     "HapticCbfError",
     "LinkError",
     "MapError",
+    "ScanError",
 ]
 
 
@@ -68,3 +70,14 @@ class EngageRefusedError(HapticCbfError):
 
 class EmulatorError(HapticCbfError):
     """The vehicle emulator was misconfigured or misused."""
+
+
+class ScanError(LinkError, ValueError):
+    """A range-sensor message (OBSTACLE_DISTANCE, DISTANCE_SENSOR) is malformed; it is
+    counted and reported, never fed to the filter. ``message`` and ``field`` name where."""
+
+    def __init__(self, message: str, field: str, detail: str) -> None:
+        self.message = message
+        self.field = field
+        self.detail = detail
+        super().__init__(f"{message}.{field}: {detail}")

@@ -61,7 +61,7 @@ from __future__ import annotations
 import math
 import tomllib
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -186,6 +186,14 @@ class Map:
         """Boundary walls followed by the extra half-planes."""
         boundary = self.boundary.walls() if self.boundary is not None else ()
         return boundary + self.walls
+
+    def without_obstacles(self) -> Map:
+        """This map's frame, start, altitude and targets with none of its walls, boxes,
+        pillars or grid (what the service knows in ``sensors`` mode)."""
+        return replace(
+            self, name=f"{self.name} (obstacles withheld)", boundary=None, walls=(), rectangles=(), circles=(),
+            grid=None, grid_source="", _cache={},
+        )  # fmt: skip
 
     @property
     def obstacle_count(self) -> int:

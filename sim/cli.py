@@ -130,6 +130,17 @@ def register(subparsers: Any) -> None:
         metavar="FILE",
         help="enable MAVLink 2 signing with this key file (32 bytes, 64 hex digits or a passphrase)",
     )
+    p.add_argument(
+        "--lidar", action="store_true",
+        help="carry a planar lidar that ray-casts the map and streams OBSTACLE_DISTANCE (PX4's format)",
+    )  # fmt: skip
+    p.add_argument("--lidar-rate", type=float, default=10.0, metavar="HZ", help="lidar scan rate (default 10 Hz)")
+    p.add_argument("--lidar-beams", type=int, default=72, help="lidar sectors over 360 deg (default 72)")
+    p.add_argument("--lidar-noise", type=float, default=0.0, metavar="M", help="range noise, 1 sigma (default 0 m)")
+    p.add_argument(
+        "--lidar-dropout", type=float, default=0.0, metavar="P", help="probability a sector reports nothing"
+    )
+    p.add_argument("--lidar-range", type=float, default=12.0, metavar="M", help="maximum range (default 12 m)")
     p.add_argument("--record", default=None, metavar="CSV", help="write the ground truth here on exit")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.set_defaults(func=run_emulator)
@@ -139,6 +150,7 @@ def run_emulator(args: argparse.Namespace) -> int:
     """Entry point of ``haptic-cbf emulator``; returns the exit code."""
     from companion.maps import load_map
     from sim.emulator import Emulator, EmulatorConfig, load_signing_key
+    from sim.lidar import LidarConfig
 
     if not args.listen and not args.connect:
         raise EmulatorConfigError("give at least one --listen or --connect endpoint")
@@ -160,7 +172,11 @@ def run_emulator(args: argparse.Namespace) -> int:
         fixed_altitude=args.fixed_altitude,
         airborne=args.airborne,
         signing_key=load_signing_key(args.signing_key) if args.signing_key else None,
-    )
+        lidar=LidarConfig(
+            beams=args.lidar_beams, rate_hz=args.lidar_rate, max_range_m=args.lidar_range, noise_m=args.lidar_noise,
+            dropout=args.lidar_dropout,
+        ) if args.lidar else None,
+    )  # fmt: skip
     stop = threading.Event()
 
     def on_signal(signum: int, frame: FrameType | None) -> None:

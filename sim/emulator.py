@@ -68,6 +68,7 @@ from sim.autopilot import (
 from sim.collision import CollisionMap
 from sim.errors import EmulatorConfigError
 from sim.estimator import EstimatorModel, EstimatorProfile, estimator_profile
+from sim.lidar import LidarConfig, PlanarLidar
 from sim.links import Link, PeerKey, open_link, parse_endpoint
 from sim.mavframe import FrameSpec, FrameWriter, decode_frame
 from sim.px4 import DEFAULT_RATES_HZ, FLIGHT_SW_VERSION, PX4Autopilot, setpoint_or_rejection
@@ -198,7 +199,8 @@ class EmulatorConfig:
     ``params``: parameter overrides (the flavour's names); ``fixed_altitude``: pin the
     flight height to the map altitude; ``airborne``: start armed and hovering (at the map
     altitude; 1.5 m in open space);
-    ``signing_key``: 32-byte key enabling MAVLink 2 signing.
+    ``signing_key``: 32-byte key enabling MAVLink 2 signing; ``lidar``: a planar lidar
+    (:mod:`sim.lidar`) ray-casting the map and streaming OBSTACLE_DISTANCE at its rate.
 
     Placement of the map (the autopilot knows nothing of it): the vehicle boots at
     ``boot_position`` (map north, east m; default the map's start) heading ``boot_yaw``
@@ -227,6 +229,7 @@ class EmulatorConfig:
     boot_position: tuple[float, float] | None = None
     boot_yaw: float | None = None
     home_alt_corrections: bool | None = None
+    lidar: LidarConfig | None = None
 
     def __post_init__(self) -> None:
         if self.autopilot not in AUTOPILOTS:
@@ -307,6 +310,8 @@ class _LinkState:
             self.encoder.signing.timestamp = _signing_now()
         for msg_id, hz in emu.autopilot.default_rates_hz.items():
             self.set_rate(msg_id, hz, emu.config.rate_hz, 0.0)
+        if emu.lidar is not None:  # the sensor's own rate, whatever the autopilot streams
+            self.set_rate(M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE, emu.lidar.config.rate_hz, emu.config.rate_hz, 0.0)
 
     def set_rate(self, msg_id: int, hz: float, cap_hz: float, now: float) -> None:
         """Stream ``msg_id`` at ``hz`` (capped at ``cap_hz``; <= 0 stops it), first at ``now``."""
@@ -467,6 +472,14 @@ class Emulator:
             M.MAVLINK_MSG_ID_HIL_STATE_QUATERNION: self._hil_state_quaternion,
             EKF_STATUS_REPORT_ID: self._ekf_status_report,
         }
+        #: the simulated lidar (None: no range sensor)
+        self.lidar: PlanarLidar | None = None
+        self._lidar_scan: tuple[float, tuple[Any, ...]] = (math.nan, ())
+        if cfg.lidar is not None:
+            if m is None:
+                raise EmulatorConfigError("lidar: needs a map to ray-cast")
+            self.lidar = PlanarLidar(cfg.lidar, m, seed=cfg.seed + 7919)
+            self._builders[M.MAVLINK_MSG_ID_OBSTACLE_DISTANCE] = self._obstacle_distance
         if isinstance(self.autopilot, PX4Autopilot):  # ArduPilot SITL's, not PX4's
             del self._builders[M.MAVLINK_MSG_ID_SIM_STATE], self._builders[EKF_STATUS_REPORT_ID]
         else:  # ArduCopter sends neither (facts 13.2); HIL_STATE_QUATERNION is PX4 SIH's
@@ -1078,6 +1091,17 @@ class Emulator:
         return (int(v.t * 1e6), list(self._quaternion()), 0.0, 0.0, v.yaw_rate, round(lat * 1e7), round(lon * 1e7),
                 round(alt * 1000.0), round(vn * 100.0), round(ve * 100.0), round(vd * 100.0), speed, speed, 0, 0,
                 -1000)  # fmt: skip
+
+    def _obstacle_distance(self) -> tuple[Any, ...] | None:
+        """The lidar's scan at the true pose, once per tick whatever the number of links."""
+        lidar = self.lidar
+        if lidar is None:
+            return None
+        t = self.vehicle.t
+        if self._lidar_scan[0] != t:
+            v = self.vehicle
+            self._lidar_scan = (t, lidar.scan(v.n, v.e, v.yaw, t))
+        return self._lidar_scan[1]
 
     def _ekf_status_report(self) -> tuple[Any, ...]:
         ap = self.autopilot

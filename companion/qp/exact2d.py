@@ -46,6 +46,7 @@ __all__ = [
     "solve",
     "solve_qp2",
     "solve_record",
+    "solve_working_set",
 ]
 
 FEAS_TOL = 1e-9
@@ -139,6 +140,60 @@ def solve_record(record: np.ndarray, m: int, r: np.ndarray, x: np.ndarray, z: np
     x[0] = 0.0
     x[1] = 0.0
     return INFEASIBLE
+
+
+@njit(cache=True, fastmath=False)
+def solve_working_set(
+    record: np.ndarray, m: int, r: np.ndarray, x: np.ndarray, z: np.ndarray, scratch: np.ndarray, in_set: np.ndarray
+) -> int:
+    """:func:`solve_record` for many rows, over a working set: start from the row ``r``
+    violates most, solve over the set, add the row that answer violates most, repeat.
+    Exact: the final answer is optimal for a subset of the rows and satisfies them all, so
+    it is optimal for all. Usually two or three solves over two or three rows; O(m) per
+    round. ``scratch`` (>= 3m floats) and ``in_set`` (>= m booleans) are work space, ``z``
+    (>= m) receives the working set's multipliers (in its packed order). Returns as
+    :func:`solve_record` (the rows of the last solve)."""
+    r0 = r[0]
+    r1 = r[1]
+    worst = -1
+    worst_gap = -FEAS_TOL
+    for k in range(m):
+        in_set[k] = False
+        gap = record[k] * r0 + record[m + k] * r1 - record[2 * m + k]
+        if gap < worst_gap:
+            worst, worst_gap = k, gap
+    if worst < 0:
+        x[0] = r0
+        x[1] = r1
+        return 0
+    in_set[worst] = True
+    count = 1
+    code = INFEASIBLE
+    for _ in range(m):
+        j = 0
+        for k in range(m):
+            if in_set[k]:
+                scratch[j] = record[k]
+                scratch[count + j] = record[m + k]
+                scratch[2 * count + j] = record[2 * m + k]
+                j += 1
+        code = solve_record(scratch, count, r, x, z)
+        if code < 0:
+            return code
+        u0 = x[0]
+        u1 = x[1]
+        worst = -1
+        worst_gap = -FEAS_TOL
+        for k in range(m):
+            if not in_set[k]:
+                gap = record[k] * u0 + record[m + k] * u1 - record[2 * m + k]
+                if gap < worst_gap:
+                    worst, worst_gap = k, gap
+        if worst < 0:
+            return code
+        in_set[worst] = True
+        count += 1
+    return code
 
 
 def solve_qp2(G: np.ndarray, h: np.ndarray, r: np.ndarray) -> tuple[int, np.ndarray, np.ndarray]:

@@ -65,6 +65,7 @@ from companion.service.config import PlacementMode, ServiceConfig
 from companion.service.link import MavsdkLink, VehicleLink, in_daemon_thread
 from companion.service.realtime import renice_process_threads, set_gil_switch_interval, set_threads_nice
 from companion.service.sdnotify import Notifier, watchdog_interval_s
+from companion.service.sensors import SensorBox, SensorFeed
 from companion.service.servo import EngageGesture, ServoLoop, TickRecord, margin_for
 from companion.service.servo_process import ServoProcess, ServoSpec, vehicle_in_map
 from companion.service.state import CommandBox, LinkStatus, PlacementBox, VehicleBox
@@ -115,6 +116,8 @@ class ServiceReport:
     refusals: list[str] = field(default_factory=list)
     final_mode: str = ""
     events: list[tuple[float, str, str]] = field(default_factory=list)
+    #: the range-sensor feed's counts (sensors modes): scans, blind, malformed by field, ...
+    sensors: dict[str, Any] = field(default_factory=dict)
 
 
 class LoopWatchdog:
@@ -168,11 +171,17 @@ class Service:
         device_factory: Callable[[Any], Any] | None = None,
     ) -> None:
         self.config = config
+        sensors = config.sensors
         self.map = map or load_map(config.map)
+        if not sensors.uses_map:  # sensors mode: the map gives the frame, the start and the targets
+            self.map = self.map.without_obstacles()
         self._controller_injected = controller is not None
+        #: filter slots for sensor discs: the real ones and one virtual disc per unknown bearing bin
+        self.sensor_capacity = sensors.max_discs + 72 if sensors.uses_sensors else 0
         self.controller = controller or TeleopController(
-            self.map, config.params, config.control.condition, config.control.mode
-        )
+            self.map, config.params, config.control.condition, config.control.mode,
+            sensor_capacity=self.sensor_capacity,
+        )  # fmt: skip
         self.link: VehicleLink = link or MavsdkLink(
             config.vehicle.url,
             connect_timeout_s=config.vehicle.connect_timeout_s,
@@ -183,6 +192,13 @@ class Service:
         #: a picklable callable that opens the device in the servo process (the demo's Touch)
         self._device_factory = device_factory
         self.vehicle_box = VehicleBox()
+        #: range-sensor barriers (sensors modes): the link feeds them, the servo reads them
+        self.sensor_box: SensorBox | None = None
+        self.sensor_feed: SensorFeed | None = None
+        if sensors.uses_sensors:
+            self.sensor_box = SensorBox()
+            self.sensor_feed = SensorFeed(sensors, self.vehicle_box, self.sensor_box)
+            self.link.scan_sink = self.sensor_feed.on_message
         self.command_box = CommandBox()
         self.placement_box = PlacementBox()
         self.link_status = LinkStatus()
@@ -272,15 +288,20 @@ class Service:
         if self.servo_in_process:
             device_source = self._device_factory or dict(self.config.device)
             hub = getattr(self.telemetry, "hub", None)
+            slot_bytes = 0
+            if self.sensor_box is not None:  # discs, the scan's returns, pickling's overhead
+                slot_bytes = self.sensor_capacity * 24 + 72 * 16 + 2048
             spec = ServoSpec(
                 controller, self.config.control, self.config.safety, self.estimator, self.response, device_source,
-                telemetry_period_s=getattr(hub, "record_period_s", None),
+                telemetry_period_s=getattr(hub, "record_period_s", None), sensor_slot_bytes=slot_bytes,
+                scan_stale_s=self.config.sensors.stale_s,
             )  # fmt: skip
             self.servo = ServoProcess(
                 spec, self.vehicle_box, self.link_status, self.placement_box,
                 is_offboard=lambda: self.phase is FlightPhase.OFFBOARD, notifier=self.notifier,
                 watchdog_interval_s=watchdog_interval_s(), on_engage=self._request_engage_threadsafe,
                 on_telemetry=self._publish_row if self.telemetry is not None else None,
+                sensor_box=self.sensor_box,
             )  # fmt: skip
             self.command_box = self.servo.command_box
             return None
@@ -293,6 +314,7 @@ class Service:
             self.config.control, self.config.safety, placement_box=self.placement_box,
             estimator=self.estimator, response=self.response, notifier=self.notifier,
             watchdog_interval_s=watchdog_interval_s(), on_tick=self._tick_hook,
+            sensors=self.sensor_box, scan_stale_s=self.config.sensors.stale_s,
         )  # fmt: skip
         self.servo = servo
         return servo
@@ -437,6 +459,21 @@ class Service:
                 self._event(
                     "warning", f"{quirks.display_name} answered MAV_RESULT {result} to {stream.name} at {rate:g} Hz"
                 )
+        if self.sensor_feed is not None:
+            sc = self.config.sensors
+            self._event(
+                "info",
+                f"sensors mode {sc.mode!r}: barriers from OBSTACLE_DISTANCE / DISTANCE_SENSOR, kept {sc.keep_s:g} s, "
+                f"unknown bearings {sc.unknown}"
+                + (f" at {sc.unknown_range_m:g} m" if sc.unknown == "blocked" else "")
+                + f", stale after {sc.stale_s:g} s"
+                + ("" if sc.uses_map else "; the map's obstacles are not used"),
+            )
+            if self.link.autopilot == "ardupilot":  # ArduPilot streams nothing until asked
+                try:
+                    await self.link.request_message(132, 10.0)  # DISTANCE_SENSOR (its proximity sectors)
+                except LinkError as exc:
+                    self._event("warning", f"requesting DISTANCE_SENSOR at 10 Hz: {exc}")
         await self._check_failsafe_params()
         self._event(
             "info",
@@ -512,6 +549,14 @@ class Service:
             self.report.faults = dict(self.servo.stats.faults)
             self.report.min_barrier = self.servo.stats.min_barrier
             self.report.events.extend(self.servo.events)
+        if self.sensor_feed is not None:
+            self._drain_sensor_events()
+            st = self.sensor_feed.stats
+            self.report.sensors = {
+                "scans": st.scans, "blind": st.blind, "skipped": st.skipped, "unplaced": st.unplaced,
+                "out_of_range_sectors": st.out_of_range, "malformed": dict(st.malformed),
+                "memory": len(self.sensor_feed.memory), "memory_dropped": self.sensor_feed.memory.dropped,
+            }  # fmt: skip
         self.report.setpoints_sent = self.link_status.setpoints_sent
         self.report.zero_setpoints_sent = self.link_status.zero_setpoints_sent
         self.report.final_mode = self.vehicle_box.snapshot().mode
@@ -845,6 +890,7 @@ class Service:
             if servo is None:
                 await asyncio.sleep(0.05)
                 continue
+            self._drain_sensor_events()
             events = list(servo.events)
             for t, level, text in events[seen:]:
                 log.log({"error": logging.ERROR, "warning": logging.WARNING}.get(level, logging.INFO), text)
@@ -855,6 +901,19 @@ class Service:
             if not servo.alive:
                 raise servo.error or RuntimeError("servo loop stopped")
             await asyncio.sleep(0.05)
+
+    def _drain_sensor_events(self) -> None:
+        """The range-sensor feed's events into the run's log (and the telemetry)."""
+        feed = self.sensor_feed
+        if feed is None:
+            return
+        while feed.events:
+            t, level, text = feed.events.popleft()
+            self.report.events.append((t, level, text))
+            log.log({"error": logging.ERROR, "warning": logging.WARNING}.get(level, logging.INFO), text)
+            if self.telemetry is not None:
+                with contextlib.suppress(Exception):
+                    self.telemetry.event(t, level, text)
 
     async def _lander(self) -> None:
         """On request: brake, leave offboard (hold), land (the autopilot disarms on touchdown)."""
@@ -999,6 +1058,11 @@ class Service:
         ]  # fmt: skip
         if missing:
             return "no " + ", no ".join(missing) + f" within {_STREAM_GRACE_S:g} s of asking"
+        if self.sensor_box is not None:
+            obstacles = self.sensor_box.get()
+            if obstacles is None or now - obstacles.received > self.config.sensors.stale_s:
+                mode = self.config.sensors.mode
+                return f"no usable range scan (OBSTACLE_DISTANCE / DISTANCE_SENSOR) for sensors mode {mode!r}"
         _margin, problem = margin_for(
             self.vehicle_box.snapshot().accuracy, now, self.estimator, self.config.params.cbf.p
         )

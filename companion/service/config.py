@@ -70,6 +70,21 @@ Tables::
     hang_exit_s = 5.0                # event loop stuck this long: dump stacks, exit (0: off)
     hold_timeout_s = 2.0             # every way out: the vehicle reports holding within this
 
+    [sensors]                        # barriers from the vehicle's range sensors (companion.scans)
+    mode = "map"                     # map | sensors (the map's obstacles are not used) | map+sensors
+    stale_s = 0.3                    # no usable scan for this long: fault (sensors modes)
+    keep_s = 2.0                     # a return stays a barrier this long after it was last seen
+    cell_m = 0.1                     # the memory keeps one return per cell this size
+    clear_margin_m = 0.1             # a sector forgets returns nearer than its range by this
+    unknown = "blocked"              # blocked | free: bearings nobody measured recently
+    unknown_range_m = 1.0            # blocked: a virtual obstacle this far in each such bearing
+    unknown_hold_s = 0.5             # a bearing counts as measured this long after its last reading
+    radius_m = 4.0                   # returns within this of the vehicle become barriers
+    fine_radius_m = 1.0              # beyond this, returns merge into one bounding disc per cell
+    coarse_cell_m = 0.5              #   of this size (fewer rows for the filter; only more cautious)
+    max_discs = 256                  # at most this many sensor barriers, nearest first
+    capacity = 2048                  # returns the memory holds
+
     [device]                         # passed to drivers.open_device (backend + its options)
     backend = "sim"
 
@@ -102,6 +117,7 @@ __all__ = [
     "PlacementConfig",
     "PlacementMode",
     "SafetyConfig",
+    "SensorsConfig",
     "ServiceConfig",
     "VehicleConfig",
     "load_config",
@@ -294,6 +310,52 @@ class SafetyConfig:
             raise ConfigError(f"safety.hang_exit_s: must be 0 (off) or >= 1 s, got {self.hang_exit_s}")
 
 
+SENSOR_MODES = ("map", "sensors", "map+sensors")
+
+
+@dataclass(frozen=True)
+class SensorsConfig:
+    """Barriers from range sensors (m, s); see :mod:`companion.scans`."""
+
+    mode: str = "map"
+    stale_s: float = 0.3
+    keep_s: float = 2.0
+    cell_m: float = 0.1
+    clear_margin_m: float = 0.1
+    unknown: str = "blocked"
+    unknown_range_m: float = 1.0
+    unknown_hold_s: float = 0.5
+    radius_m: float = 4.0
+    fine_radius_m: float = 1.0
+    coarse_cell_m: float = 0.5
+    max_discs: int = 256
+    capacity: int = 2048
+
+    def __post_init__(self) -> None:
+        if self.mode not in SENSOR_MODES:
+            raise ConfigError(f"sensors.mode: must be one of {' | '.join(SENSOR_MODES)}, got {self.mode!r}")
+        if self.unknown not in ("blocked", "free"):
+            raise ConfigError(f"sensors.unknown: must be blocked | free, got {self.unknown!r}")
+        for name in ("stale_s", "keep_s", "cell_m", "unknown_range_m", "radius_m", "fine_radius_m", "coarse_cell_m"):
+            _number(f"sensors.{name}", getattr(self, name))
+        for name in ("clear_margin_m", "unknown_hold_s"):
+            _number(f"sensors.{name}", getattr(self, name), positive=False, minimum=0.0)
+        for name in ("max_discs", "capacity"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 100_000:
+                raise ConfigError(f"sensors.{name}: must be an integer in 1..100000, got {value!r}")
+
+    @property
+    def uses_sensors(self) -> bool:
+        """True in the sensors and map+sensors modes."""
+        return self.mode != "map"
+
+    @property
+    def uses_map(self) -> bool:
+        """True in the map and map+sensors modes (the map's obstacles are barriers)."""
+        return self.mode != "sensors"
+
+
 @dataclass(frozen=True)
 class ServiceConfig:
     """The whole service configuration; ``source`` says where it came from."""
@@ -304,6 +366,7 @@ class ServiceConfig:
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     placement: PlacementConfig = field(default_factory=PlacementConfig)
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    sensors: SensorsConfig = field(default_factory=SensorsConfig)
     device: dict[str, Any] = field(default_factory=lambda: {"backend": "sim"})
     params: CoreParams = field(default_factory=CoreParams)
     telemetry: dict[str, Any] = field(default_factory=dict)
@@ -319,7 +382,9 @@ class ServiceConfig:
 
     @classmethod
     def _from_mapping(cls, data: Mapping[str, Any], source: str) -> ServiceConfig:
-        allowed = {"map", "control", "vehicle", "safety", "placement", "estimator", "device", "params", "telemetry"}
+        allowed = {
+            "map", "control", "vehicle", "safety", "placement", "estimator", "sensors", "device", "params", "telemetry",
+        }  # fmt: skip
         for key in data:
             if key not in allowed:
                 raise ConfigError(f"{key}: unknown key (allowed: {', '.join(sorted(allowed))})")
@@ -330,7 +395,7 @@ class ServiceConfig:
             kwargs["map"] = data["map"]
         sections: dict[str, type[Any]] = {
             "control": ControlConfig, "vehicle": VehicleConfig, "safety": SafetyConfig,
-            "placement": PlacementConfig, "estimator": EstimatorConfig,
+            "placement": PlacementConfig, "estimator": EstimatorConfig, "sensors": SensorsConfig,
         }  # fmt: skip
         for name, section_cls in sections.items():
             if name not in data:

@@ -114,6 +114,7 @@ async def run_demo(
     truth: Any = None,
     vision: Any = None,
     world: Map | None = None,
+    lidar: Any = None,
 ) -> DemoResult:
     """Fly one demo flight; returns when the pilot has reached every target (or timeout).
 
@@ -124,7 +125,9 @@ async def run_demo(
     ``truth``: a :class:`sim.sitl.TruthSource` for its simulator's ground truth; ``vision``:
     a :class:`sim.sitl.VisionBridge` fed from that truth (PX4 SIH flown on external vision).
     ``world``: the built-in vehicle flies in this map, and contact is judged in it, while the
-    service and the pilot use ``map`` (e.g. the world's rasterised occupancy grid)."""
+    service and the pilot use ``map`` (e.g. the world's rasterised occupancy grid).
+    ``lidar``: a :class:`sim.lidar.LidarConfig` for the built-in vehicle; in the sensors modes
+    it carries the default one unless told otherwise (the service then sees only its scans)."""
     from drivers import create_device
     from sim.waypoint_pilot import PilotView, WaypointPilot
 
@@ -144,13 +147,18 @@ async def run_demo(
         port = free_udp_port()
         vehicle_url = f"udpin://127.0.0.1:{port}"
         if emulator_process:
+            lidar_args = ["--lidar"] if cfg.sensors.uses_sensors else []
             process = subprocess.Popen(
                 [sys.executable, "-m", "sim.cli", "emulator", "--map", str(truth_map.source), "--fixed-altitude",
-                 "--connect", f"udp://127.0.0.1:{port}"],
+                 "--connect", f"udp://127.0.0.1:{port}", *lidar_args],
                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, preexec_fn=_die_with_parent,
             )  # fmt: skip
         else:
             base = emulator_config or EmulatorConfig(fixed_altitude=True)
+            if lidar is not None or (cfg.sensors.uses_sensors and base.lidar is None):
+                from sim.lidar import LidarConfig
+
+                base = replace(base, lidar=lidar or LidarConfig())
             emulator = Emulator(replace(base, map=truth_map), connect=[f"udp://127.0.0.1:{port}"])
             emulator.start()
         if cfg.vehicle.estimator_settle_s is None:

@@ -77,6 +77,9 @@ class VehicleLink(abc.ABC):
 
     autopilot: str = "unknown"
     quirks: AutopilotQuirks | None = None
+    #: set before connect to receive range-sensor messages: (name, fields, monotonic s),
+    #: from any component of the vehicle (a lidar may speak MAVLink beside the autopilot)
+    scan_sink: Callable[[str, dict[str, Any], float], None] | None = None
 
     @abc.abstractmethod
     async def connect(self, box: VehicleBox) -> None:
@@ -399,6 +402,23 @@ class MavsdkLink(VehicleLink):
             names.append(quirks.accuracy_stream)
         for name in names:
             direct.subscribe_message(name, raw)
+        sink = self.scan_sink
+        if sink is not None:
+
+            def scan(message: Any, _ud: Any) -> None:
+                now = time.monotonic()
+                name = message.message_name
+                try:
+                    fields = json.loads(message.fields_json)
+                except ValueError:
+                    fields = {"_undecodable": message.fields_json}  # the feed rejects it, by name
+                try:
+                    sink(name, fields, now)
+                except Exception:  # a bug in the feed must not end MAVSDK's callback thread
+                    log.exception("range-sensor feed failed on %s", name)
+
+            for name in ("OBSTACLE_DISTANCE", "DISTANCE_SENSOR"):
+                direct.subscribe_message(name, scan)
 
     # ---------------------------------------------------------------- queries
     def health(self) -> Health:

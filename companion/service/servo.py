@@ -39,6 +39,7 @@ from companion.placement import MapPlacement
 from companion.service.config import ControlConfig, EstimatorConfig, SafetyConfig
 from companion.service.realtime import lock_memory, promote_current_thread, set_gil_switch_interval
 from companion.service.sdnotify import Notifier
+from companion.service.sensors import discs_to_map
 from companion.service.state import (
     Accuracy,
     CommandBox,
@@ -57,6 +58,12 @@ log = logging.getLogger("haptic_cbf.servo")
 _SPRINGS_CENTRING = 15.0  # N/m, the paper's light centring spring (render_springs)
 _SPRINGS_PLANE = 300.0  # N/m, plane constraint at the workspace centre height
 _SPRINGS_PLANE_DAMPING = 2.0  # N s/m
+
+
+class SensorSource(Protocol):
+    """Where the range-sensor barriers come from (:class:`~companion.service.sensors.SensorBox`)."""
+
+    def get(self) -> Any: ...
 
 
 class VehicleSource(Protocol):
@@ -151,6 +158,8 @@ class ServoLoop:
         watchdog_interval_s: float | None = None,
         on_tick: Callable[[TickRecord], None] | None = None,
         before_tick: Callable[[], None] | None = None,
+        sensors: SensorSource | None = None,
+        scan_stale_s: float = 0.3,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.device = device
@@ -166,6 +175,13 @@ class ServoLoop:
         self.before_tick = before_tick  #: called first in every tick (the servo process reads its inbox)
         self.clock = clock
         self.placement_box = placement_box
+        #: range-sensor barriers (sensors modes): their discs go to the filter, their age is checked
+        self.sensors = sensors
+        self.scan_stale_s = float(scan_stale_s)
+        self._sensor_seq = -1
+        self._sensor_placement: MapPlacement | None = None
+        self.sensor_discs = 0  #: sensor barriers in force
+        self.sensor_virtual = 0  #: of which placed for unknown bearings
         self.estimator = estimator or EstimatorConfig()
         self.response = response
         self.history = SetpointHistory(256)
@@ -338,6 +354,8 @@ class ServoLoop:
                 fault = f"vehicle state stale ({state_age * 1e3:.0f} ms old)"
             elif placement is None:
                 fault = _WAITING_FOR_PLACEMENT
+        if self.sensors is not None:
+            fault = self._update_sensors(now, placement, fault)
         margin, estimator_problem = self._estimator_margin(telemetry, now, period)
         if fault is None and estimator_problem is not None:
             fault = estimator_problem
@@ -415,6 +433,23 @@ class ServoLoop:
         if self.on_tick is not None:
             self.on_tick(record)
         return record
+
+    def _update_sensors(self, now: float, placement: MapPlacement | None, fault: str | None) -> str | None:
+        """Hand new sensor discs to the filter (in the map frame) and check the scan's age."""
+        assert self.sensors is not None
+        obstacles = self.sensors.get()
+        if obstacles is None or not math.isfinite(obstacles.received):
+            return fault or _WAITING_FOR_SCAN
+        if placement is not None and (obstacles.seq != self._sensor_seq or placement is not self._sensor_placement):
+            self._sensor_seq = obstacles.seq
+            self._sensor_placement = placement
+            self.controller.filter.set_sensor_discs(discs_to_map(obstacles.discs, placement))
+            self.sensor_discs = int(obstacles.discs.shape[0])
+            self.sensor_virtual = int(obstacles.virtual)
+        age = now - obstacles.received
+        if fault is None and age > self.scan_stale_s:
+            return f"range scan stale ({age * 1e3:.0f} ms old)"
+        return fault
 
     def _applied_law_force(self, stylus: Any) -> tuple[float, float, float] | None:
         """What the device applied over the last period of the force law's output (N): its
@@ -520,7 +555,8 @@ class EngageGesture:
 _WAITING_FOR_VEHICLE = "waiting for vehicle telemetry"
 _WAITING_FOR_POSITION = "waiting for the vehicle's position estimate"
 _WAITING_FOR_PLACEMENT = "waiting for the map to be placed (engage)"
-_WAITING = frozenset({_WAITING_FOR_VEHICLE, _WAITING_FOR_POSITION, _WAITING_FOR_PLACEMENT})
+_WAITING_FOR_SCAN = "waiting for the first range scan"
+_WAITING = frozenset({_WAITING_FOR_VEHICLE, _WAITING_FOR_POSITION, _WAITING_FOR_PLACEMENT, _WAITING_FOR_SCAN})
 _IDENTITY = MapPlacement()
 #: Setpoints are recorded for the prediction at most this often (s).
 _HISTORY_INTERVAL_S = 0.01

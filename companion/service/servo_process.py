@@ -192,6 +192,8 @@ class ServoSpec:
     response: VelocityResponse | None
     device: Mapping[str, Any] | Callable[[ChildView], Any]
     telemetry_period_s: float | None = None  #: send a telemetry row this often (s); None: none
+    sensor_slot_bytes: int = 0  #: > 0: range-sensor barriers come through a slot this large
+    scan_stale_s: float = 0.3  #: a range scan older than this is a fault (s)
 
 
 class _SnapshotBox:
@@ -329,7 +331,21 @@ class _Pipe:
                 time.sleep(0.002)
 
 
-def _child_main(spec: ServoSpec, inbox_buffer: Any, outbox_buffer: Any, connection: Any, parent_pid: int) -> None:
+class _SlotSensors:
+    """The child's sensor source: the slot's latest :class:`~companion.service.sensors.SensorObstacles`."""
+
+    def __init__(self, slot: SharedSlot) -> None:
+        self.slot = slot
+
+    def get(self) -> Any:
+        self.slot.read()
+        return self.slot.value
+
+
+def _child_main(
+    spec: ServoSpec, inbox_buffer: Any, outbox_buffer: Any, connection: Any, parent_pid: int,
+    sensor_buffer: Any = None,
+) -> None:  # fmt: skip
     """The servo process: open the device, run the loop until told to stop, report."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the parent's: it brakes, then stops us
     pipe = _Pipe(connection)
@@ -398,6 +414,8 @@ def _child_main(spec: ServoSpec, inbox_buffer: Any, outbox_buffer: Any, connecti
             device, spec.controller, view.vehicle_box, _OutboxCommandBox(outbox, status), view.link_status,
             spec.control, spec.safety, placement_box=view.placement_box, estimator=spec.estimator,
             response=spec.response, on_tick=on_tick, before_tick=before_tick,
+            sensors=_SlotSensors(SharedSlot(buffer=sensor_buffer)) if sensor_buffer is not None else None,
+            scan_stale_s=spec.scan_stale_s,
         )  # fmt: skip
         view.servo = servo
         spec.controller.warm_up()
@@ -465,8 +483,12 @@ class ServoProcess:
         watchdog_interval_s: float | None = None,
         on_engage: Callable[[], None] | None = None,
         on_telemetry: Callable[[Any], None] | None = None,
+        sensor_box: Any = None,
     ) -> None:
         self.spec = spec
+        self.sensor_box = sensor_box
+        self._sensor_slot = SharedSlot(spec.sensor_slot_bytes) if spec.sensor_slot_bytes > 0 else None
+        self._sensor_seq = -1
         self.vehicle_box = vehicle_box
         self.link_status = link_status
         self.placement_box = placement_box
@@ -502,7 +524,8 @@ class ServoProcess:
         self._publish()
         self._process = ctx.Process(
             target=_child_main, name="haptic-cbf servo",
-            args=(self.spec, self._inbox.buffer, self._outbox.buffer, writer, os.getpid()), daemon=True,
+            args=(self.spec, self._inbox.buffer, self._outbox.buffer, writer, os.getpid(),
+                  None if self._sensor_slot is None else self._sensor_slot.buffer), daemon=True,
         )  # fmt: skip
         self._process.start()
         writer.close()
@@ -597,6 +620,11 @@ class ServoProcess:
         )  # fmt: skip
         with self._publish_lock:  # one writer at a time
             self._inbox.write(inbox)
+            if self._sensor_slot is not None and self.sensor_box is not None:
+                obstacles = self.sensor_box.get()
+                if obstacles is not None and obstacles.seq != self._sensor_seq:
+                    self._sensor_seq = obstacles.seq
+                    self._sensor_slot.write(obstacles)
 
     def _publish_loop(self) -> None:
         while not self._exited.is_set():
