@@ -35,8 +35,8 @@ discs inside it and nearer than its range less ``clear_margin_m`` are forgotten.
 **Memory** (:class:`ObstacleMemory`, map frame): discs are kept one per ``cell_m`` cell
 (the newest wins) for ``keep_s`` after they were last seen, so returns that leave the
 field of view stay barriers for that long. **Unknown space** is conservative by default
-(``unknown="blocked"``): a bearing (72 bins of 5 degrees, map frame) that no sector has
-measured for ``unknown_hold_s`` gets a virtual disc ``unknown_range_m`` from the vehicle,
+(``unknown="blocked"``): a bearing (72 bins of 5 degrees, centred on k 5 degrees from
+north) that no sector has measured for ``unknown_hold_s`` gets a virtual disc ``unknown_range_m`` from the vehicle,
 re-placed at every scan, so the vehicle moves into space nobody has looked at only as fast
 as it could stop within that range; ``unknown="free"`` treats it as empty.
 
@@ -345,10 +345,10 @@ class ObstacleMemory:
             keep = np.zeros(0, dtype=bool)
         # 2. the bins these sectors measured
         for b in bearings[measured].tolist():
-            lo = math.ceil((b - half_width) / _BIN_WIDTH - 0.5)
-            hi = math.floor((b + half_width) / _BIN_WIDTH - 0.5)
+            lo = math.ceil((b - half_width) / _BIN_WIDTH)  # bins centred within the sector
+            hi = math.floor((b + half_width) / _BIN_WIDTH)
             if hi < lo:  # a sector narrower than a bin: its nearest bin
-                lo = hi = round(b / _BIN_WIDTH - 0.5)
+                lo = hi = round(b / _BIN_WIDTH)
             self.bin_seen[np.arange(lo, hi + 1) % _BINS] = t
         # 3. new discs, one per cell (the newest wins)
         hit = np.isfinite(ranges)
@@ -393,7 +393,7 @@ class ObstacleMemory:
         bins = self.unknown_bins(t)
         if not bins.size:
             return real, 0
-        angle = (bins + 0.5) * _BIN_WIDTH
+        angle = bins * _BIN_WIDTH
         d = self.unknown_range_m
         virtual = np.column_stack(
             (cx + d * np.cos(angle), cy + d * np.sin(angle), np.full(bins.size, d * math.tan(_BIN_WIDTH / 2)))
