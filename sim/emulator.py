@@ -471,6 +471,7 @@ class Emulator:
             M.MAVLINK_MSG_ID_SIM_STATE: self._sim_state,
             M.MAVLINK_MSG_ID_HIL_STATE_QUATERNION: self._hil_state_quaternion,
             EKF_STATUS_REPORT_ID: self._ekf_status_report,
+            M.MAVLINK_MSG_ID_DISTANCE_SENSOR: self._distance_sensor,
         }
         #: the simulated lidar (None: no range sensor)
         self.lidar: PlanarLidar | None = None
@@ -484,7 +485,7 @@ class Emulator:
             del self._builders[M.MAVLINK_MSG_ID_SIM_STATE], self._builders[EKF_STATUS_REPORT_ID]
         else:  # ArduCopter sends neither (facts 13.2); HIL_STATE_QUATERNION is PX4 SIH's
             for msg_id in (M.MAVLINK_MSG_ID_ESTIMATOR_STATUS, M.MAVLINK_MSG_ID_ODOMETRY,
-                           M.MAVLINK_MSG_ID_HIL_STATE_QUATERNION):  # fmt: skip
+                           M.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, M.MAVLINK_MSG_ID_DISTANCE_SENSOR):  # fmt: skip
                 del self._builders[msg_id]
         #: input types decoded without pymavlink's byte-wise parser (see mavframe.decode_frame)
         self._rx_specs: dict[int, FrameSpec | None] = {
@@ -1091,6 +1092,16 @@ class Emulator:
         return (int(v.t * 1e6), list(self._quaternion()), 0.0, 0.0, v.yaw_rate, round(lat * 1e7), round(lon * 1e7),
                 round(alt * 1000.0), round(vn * 100.0), round(ve * 100.0), round(vd * 100.0), speed, speed, 0, 0,
                 -1000)  # fmt: skip
+
+    def _distance_sensor(self) -> tuple[Any, ...] | None:
+        """PX4 SIH's down-facing rangefinder: the height above the ground along the body's
+        down axis (cm), UINT16_MAX cm beyond its 100 m (as sih.cpp, after a LightWare LW20)."""
+        v = self.vehicle
+        roll, pitch = v.attitude()
+        tilt = max(math.cos(roll) * math.cos(pitch), 0.1)
+        height = max(-v.d, 0.0) / tilt
+        cm = 65535 if height > 100.0 else round(height * 100.0)
+        return (self._boot_ms(), 0, 10000, cm, 0, 0, 25, 0, 0.0, 0.0, [0.0, 0.0, 0.0, 0.0], 0)
 
     def _obstacle_distance(self) -> tuple[Any, ...] | None:
         """The lidar's scan at the true pose, once per tick whatever the number of links."""

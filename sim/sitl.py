@@ -14,6 +14,12 @@ judged against the map placed at the true boot pose:
 
 :class:`TruthRecorder` runs one of them in a thread and keeps (t, north, east, yaw) rows.
 
+:class:`LidarBridge` is a MAVLink lidar on the simulated vehicle: it ray-casts the map at
+the SITL's true pose (:mod:`sim.lidar`) and sends OBSTACLE_DISTANCE to the service's
+MAVLink endpoint as a component of the vehicle (MAV_COMP_ID_PERIPHERAL), the way a lidar
+on a real vehicle reaches the companion: PX4 streams OBSTACLE_DISTANCE only from its
+collision prevention, which runs in Position mode, not in Offboard.
+
 :class:`VisionBridge` makes a PX4 SIH fly the way PX4 flies indoors: it turns the SIH
 truth into an external-vision ODOMETRY (truth plus white noise, with that noise as its
 reported covariance) and sends it to PX4, whose EKF2 fuses it with
@@ -41,7 +47,7 @@ import numpy as np
 
 os.environ.setdefault("MAVLINK20", "1")
 
-__all__ = ["VISION_PARAMS", "TruthRecorder", "TruthSource", "VisionBridge", "parse_truth"]
+__all__ = ["VISION_PARAMS", "LidarBridge", "TruthRecorder", "TruthSource", "VisionBridge", "parse_truth"]
 
 EARTH_RADIUS_M = 6_371_000.0
 
@@ -298,3 +304,65 @@ class VisionBridge:
             100,
         )  # fmt: skip
         self.sent += 1
+
+
+class LidarBridge:
+    """SITL truth -> the emulator's planar lidar on ``world`` -> OBSTACLE_DISTANCE to ``url``.
+
+    Feed it the truth rows (:meth:`handle_row`, e.g. from a :class:`TruthRecorder`'s
+    ``forward``); the map is placed at the true boot pose as the demo judges the flight
+    (``align_heading`` as the service's placement). Scans go out at the lidar's rate,
+    stamped with this process's monotonic clock (the service syncs to any sender clock)."""
+
+    def __init__(
+        self, world: Any, url: str, config: Any = None, *, align_heading: bool = True, seed: int = 0
+    ) -> None:
+        from sim.lidar import LidarConfig, PlanarLidar
+
+        self.world = world
+        self.url = url
+        self.lidar = PlanarLidar(config or LidarConfig(), world, seed=seed)
+        self.align_heading = align_heading
+        self.sent = 0
+        self.error = ""
+        self._link: Any = None
+        self._placement: Any = None
+        self._next = -math.inf
+        self._last_heartbeat = -math.inf
+
+    def open(self) -> None:
+        from pymavlink import mavutil
+
+        self._link = mavutil.mavlink_connection(self.url, source_system=1, source_component=158, dialect="common")
+
+    def close(self) -> None:
+        if self._link is not None:
+            self._link.close()
+            self._link = None
+
+    def handle_row(self, row: tuple[float, float, float, float]) -> None:
+        """One truth row (monotonic s, north m, east m, yaw rad from the boot fix)."""
+        from pymavlink import mavutil
+
+        from companion.placement import MapPlacement
+
+        link = self._link
+        if link is None:
+            return
+        t, north, east, yaw = row
+        if self._placement is None:  # the first fix is the boot pose: (0, 0, yaw)
+            self._placement = MapPlacement.at_start_pose(self.world, 0.0, 0.0, yaw, align_heading=self.align_heading)
+        if t < self._next:
+            return
+        self._next = max(self._next + 1.0 / self.lidar.config.rate_hz, t)
+        if t - self._last_heartbeat > 1.0:
+            link.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GENERIC, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            self._last_heartbeat = t
+        placement = self._placement
+        mn, me = placement.to_map(north, east)
+        values = self.lidar.scan(mn, me, placement.yaw_to_map(yaw), t)
+        try:
+            link.mav.obstacle_distance_send(*values)
+            self.sent += 1
+        except OSError as exc:  # the service not listening yet: the next scan tries again
+            self.error = f"lidar bridge: {exc}"

@@ -199,6 +199,7 @@ class Service:
             self.sensor_box = SensorBox()
             self.sensor_feed = SensorFeed(sensors, self.vehicle_box, self.sensor_box)
             self.link.scan_sink = self.sensor_feed.on_message
+        self._scan_logged = -1  #: the sensor feed's last scan sent to telemetry
         self.command_box = CommandBox()
         self.placement_box = PlacementBox()
         self.link_status = LinkStatus()
@@ -891,6 +892,7 @@ class Service:
                 await asyncio.sleep(0.05)
                 continue
             self._drain_sensor_events()
+            self._log_scan()
             events = list(servo.events)
             for t, level, text in events[seen:]:
                 log.log({"error": logging.ERROR, "warning": logging.WARNING}.get(level, logging.INFO), text)
@@ -901,6 +903,18 @@ class Service:
             if not servo.alive:
                 raise servo.error or RuntimeError("servo loop stopped")
             await asyncio.sleep(0.05)
+
+    def _log_scan(self) -> None:
+        """The newest range scan and its barriers to the telemetry's map view."""
+        if self.telemetry is None or self.sensor_box is None:
+            return
+        obstacles = self.sensor_box.get()
+        placement = self.placement_box.get()
+        if obstacles is None or placement is None or obstacles.seq == self._scan_logged:
+            return
+        self._scan_logged = obstacles.seq
+        with contextlib.suppress(Exception):  # telemetry never ends a flight
+            self.telemetry.publish_scan(obstacles, placement)
 
     def _drain_sensor_events(self) -> None:
         """The range-sensor feed's events into the run's log (and the telemetry)."""

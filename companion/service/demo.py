@@ -20,6 +20,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -115,6 +116,7 @@ async def run_demo(
     vision: Any = None,
     world: Map | None = None,
     lidar: Any = None,
+    lidar_bridge: Any = None,
 ) -> DemoResult:
     """Fly one demo flight; returns when the pilot has reached every target (or timeout).
 
@@ -127,7 +129,9 @@ async def run_demo(
     ``world``: the built-in vehicle flies in this map, and contact is judged in it, while the
     service and the pilot use ``map`` (e.g. the world's rasterised occupancy grid).
     ``lidar``: a :class:`sim.lidar.LidarConfig` for the built-in vehicle; in the sensors modes
-    it carries the default one unless told otherwise (the service then sees only its scans)."""
+    it carries the default one unless told otherwise (the service then sees only its scans).
+    ``lidar_bridge``: with ``truth``, a :class:`sim.sitl.LidarBridge` fed from that truth (the
+    external autopilot's vehicle carries a MAVLink lidar)."""
     from drivers import create_device
     from sim.waypoint_pilot import PilotView, WaypointPilot
 
@@ -169,9 +173,21 @@ async def run_demo(
         from sim.sitl import TruthRecorder
 
         recorder = TruthRecorder(truth)
+        forward: list[Callable[[Any], None]] = []
         if vision is not None:  # one reader of the SIH truth port feeds both
             vision.open()
-            recorder.forward = vision.handle
+            forward.append(vision.handle)
+        if lidar_bridge is not None:
+            lidar_bridge.open()
+            rows = recorder.rows
+            forward.append(lambda _msg: lidar_bridge.handle_row(rows[-1]))
+        if forward:
+
+            def fan_out(msg: Any) -> None:
+                for handler in forward:
+                    handler(msg)
+
+            recorder.forward = fan_out
         recorder.start()
     cfg = replace(
         cfg,
@@ -257,6 +273,8 @@ async def run_demo(
             recorder.stop()
         if vision is not None:
             vision.close()
+        if lidar_bridge is not None:
+            lidar_bridge.close()
         if state_dir is not None:
             state_dir.cleanup()
     radius = cfg.params.vehicle_radius_m or m.vehicle_radius_m

@@ -65,6 +65,16 @@ class ServiceTelemetry:
         if self.hub.wants(row[0]):
             self.hub.publish(TelemetryRecord.from_tuple(row))
 
+    def publish_scan(self, obstacles: Any, placement: Any) -> None:
+        """A :class:`~companion.service.sensors.SensorObstacles` on the map view (map frame)."""
+        from companion.service.sensors import discs_to_map
+
+        returns = obstacles.returns
+        if len(returns):
+            as_discs = np.column_stack((returns, np.zeros(len(returns))))
+            returns = discs_to_map(as_discs, placement)[:, :2]
+        self.hub.log_scan(obstacles.received, returns, discs_to_map(obstacles.discs, placement), obstacles.virtual)
+
     def event(self, t: float, level: str, text: str) -> None:
         kind = next((k for prefix, k in _EVENT_KINDS if prefix in text), "info")
         self.hub.event(kind, text, level if level != "critical" else "error", t if math.isfinite(t) else None)

@@ -502,6 +502,24 @@ class RerunWriter:
         rec.log("status", rr.TextDocument(status, media_type=rr.MediaType.MARKDOWN))
         self.rows += n
 
+    def write_scan(self, t: float, returns: np.ndarray, discs: np.ndarray, virtual: int) -> None:
+        """A range scan on the map view (map frame, m): its returns as points, and the sensor
+        barriers as circles (the virtual ones, for unknown bearings, in grey)."""
+        rr, rec = self._rr, self.rec
+        rec.set_time(TIMELINE, duration=self._time(t))
+        z = -self._altitude
+        pts = np.asarray(returns, dtype=float).reshape(-1, 2)
+        rec.log("world/scan/returns", rr.Points3D(np.column_stack((pts, np.full(len(pts), z))), radii=0.02,
+                                                  colors=(255, 140, 0)))  # fmt: skip
+        arr = np.asarray(discs, dtype=float).reshape(-1, 3)
+        real = arr[: len(arr) - virtual]
+        rec.log("world/scan/barriers", rr.LineStrips3D([_circle_strip((d[0], d[1]), d[2], z, 16) for d in real],
+                                                       colors=(255, 190, 60), radii=0.005))  # fmt: skip
+        rec.log("world/scan/unknown", rr.LineStrips3D(
+            [_circle_strip((d[0], d[1]), d[2], z, 12) for d in arr[len(arr) - virtual :]], colors=(150, 150, 150),
+            radii=0.005,
+        ))  # fmt: skip
+
     def write_events(self, events: Sequence[Event]) -> None:
         """Events as a text log with levels."""
         rr, rec = self._rr, self.rec
@@ -626,6 +644,8 @@ def _child_main() -> int:
                 writer.write_events(msg[1])
             elif msg[0] == "map":
                 writer.log_map(msg[1], msg[2], msg[3])
+            elif msg[0] == "scan":
+                writer.write_scan(msg[1], msg[2], msg[3], msg[4])
         except Exception:
             errors += 1
             _log.exception("telemetry writer process: %s failed", msg[0])
@@ -760,6 +780,8 @@ class TelemetryHub:
         self._closed = False
         self._lock = threading.Lock()
         self._pending_map: tuple[str, Map, list[str], float | None] | None = None
+        self._pending_scan: tuple[str, float, np.ndarray, np.ndarray, int] | None = None
+        self.scans_logged = 0  #: range scans handed to the writer
         log_path = flight_log if flight_log is not None else (expand_path(cfg.flight_log) if cfg.flight_log else None)
         self._flight_log = FlightLogWriter(log_path, cfg.flight_log_rate_hz) if log_path is not None else None
         self._process = _WriterProcess(cfg) if cfg.rerun_enabled else None
@@ -890,6 +912,15 @@ class TelemetryHub:
         with self._lock:
             self._pending_map = ("map", light, list(names), vehicle_radius_m)
 
+    def log_scan(self, t: float, returns: np.ndarray, discs: np.ndarray, virtual: int) -> None:
+        """The latest range scan for the map view (map frame, m; ``t`` monotonic s): its returns
+        (k, 2) and barrier discs (j, 3), the last ``virtual`` for unknown bearings. Latest
+        value: a scan not yet sent when the next comes is replaced. Non-blocking."""
+        if self._process is None:
+            return
+        with self._lock:
+            self._pending_scan = ("scan", float(t), np.asarray(returns), np.asarray(discs), int(virtual))
+
     def close(self) -> None:
         """Drain the queue, flush and close the flight log, let the writer process flush
         (at most ``flush_timeout_s`` per step for an unreachable viewer) and exit. Idempotent."""
@@ -937,8 +968,11 @@ class TelemetryHub:
         proc = self._process
         with self._lock:
             pending, self._pending_map = self._pending_map, None
+            scan, self._pending_scan = self._pending_scan, None
         if pending is not None and proc is not None:
             proc.send(pending, 0)
+        if scan is not None and proc is not None and proc.send(scan, 0):
+            self.scans_logged += 1
         if self._events:
             events = []
             while self._events:

@@ -32,6 +32,7 @@ def test_the_demo_flies_the_hallway_on_sensors_alone(hallway, lidar: LidarConfig
     assert not result.crashed and result.contact_time_s == 0.0
     assert result.min_clearance_truth > 0.0
     assert result.report.sensors["scans"] > 500 and not result.report.sensors["malformed"]
+    assert result.report.sensors["skipped"] > 100  # PX4 SIH's down-facing rangefinder, left out
     # the service really knew no obstacle of the map
     assert any("the map's obstacles are not used" in text for _, _, text in result.report.events)
 

@@ -564,3 +564,38 @@ def test_setpoint_validation_follows_px4(lockstep_ideal: tuple[Emulator, MavClie
     stream(emu, c, 12.0, send_global)
     v = emu.vehicle
     assert (v.n, v.e, v.d) == pytest.approx(target, abs=0.02)
+
+
+def test_range_sensors_stream_as_px4_sends_them(hallway: Map) -> None:
+    """Issue 13: PX4 SIH's down-facing rangefinder (DISTANCE_SENSOR, 10 Hz on the onboard link,
+    as the real PX4 SIH flight showed), and the lidar's OBSTACLE_DISTANCE at its own rate in
+    the format of PX4's stream (BODY_FRD, increment 0 with increment_f, 72 cm values)."""
+    from conftest import _lockstep
+
+    from companion.scans import decode_obstacle_distance
+    from sim.lidar import LidarConfig
+
+    gen = _lockstep(EmulatorConfig(map=hallway, lidar=LidarConfig(rate_hz=20.0)))
+    emu, c = next(gen)
+    try:
+        c.clear()
+        step_until(emu, [c], lambda: False, max_seconds=2.0)
+        n = Counter(m.get_type() for m in c.received)
+        assert n["DISTANCE_SENSOR"] == pytest.approx(20, abs=1)
+        assert n["OBSTACLE_DISTANCE"] == pytest.approx(40, abs=1)
+        down = c.of_type("DISTANCE_SENSOR")[-1]
+        assert down.orientation == M.MAV_SENSOR_ROTATION_PITCH_270 and down.max_distance == 10000
+        scan = c.of_type("OBSTACLE_DISTANCE")[-1]
+        assert (scan.frame, scan.increment, scan.increment_f) == (M.MAV_FRAME_BODY_FRD, 0, 5.0)
+        assert scan.max_distance == 1200 and len(scan.distances) == 72
+        decoded = decode_obstacle_distance(scan.to_dict())
+        # on the ground at the start (1, 1): the boundary walls 1 m south and 1 m west
+        assert decoded.ranges[36] == pytest.approx(1.0, abs=0.011)  # behind (south)
+        assert decoded.ranges[54] == pytest.approx(1.0, abs=0.011)  # left (west)
+    finally:
+        gen.close()
+    ardupilot = Emulator(EmulatorConfig(map=hallway, autopilot="ardupilot"))
+    try:
+        assert M.MAVLINK_MSG_ID_DISTANCE_SENSOR not in ardupilot._builders  # SIH's, not ArduCopter's
+    finally:
+        ardupilot.close()

@@ -93,6 +93,46 @@ def test_hallway_five_targets(autopilot: str, mode: str, run_dir) -> None:  # ty
     assert result.report.final_mode in HOLD[autopilot]
 
 
+@pytest.mark.parametrize("autopilot", AUTOPILOTS)
+def test_hallway_on_sensors_alone(autopilot: str, run_dir) -> None:  # type: ignore[no-untyped-def]
+    """Issue 13 on a real autopilot: the service knows none of the map's obstacles; a MAVLink
+    lidar on the simulated vehicle (ray-cast at the SITL's true pose) is all it sees. The
+    pilot flies the demo in feedback mode; contact is judged on the SITL's truth."""
+    from companion.maps import load_map
+    from companion.service.config import PlacementConfig, SensorsConfig, ServiceConfig
+    from companion.service.demo import run_demo
+    from sim.lidar import LidarConfig
+    from sim.sitl import LidarBridge, TruthSource, VisionBridge
+
+    hallway = load_map("paper_hallway")
+    sitl = start(autopilot, run_dir, truth=False)
+    try:
+        cfg = ServiceConfig(sensors=SensorsConfig(mode="sensors"),
+                            placement=PlacementConfig(state_file=str(run_dir / "placement.json")))  # fmt: skip
+        lidar = LidarConfig(noise_m=0.03, dropout=0.05)
+        if autopilot == "px4":
+            url = "udpin://127.0.0.1:14540"
+            bridge = LidarBridge(hallway, "udpout:127.0.0.1:14540", lidar)
+            result = asyncio.run(run_demo(cfg, vehicle_url=url, timeout_s=300.0, truth=TruthSource("px4-sih",
+                                 sitl.truth_url), vision=VisionBridge(), lidar_bridge=bridge))  # fmt: skip
+        else:
+            url = "udpin://127.0.0.1:14740"
+            bridge = LidarBridge(hallway, "udpout:127.0.0.1:14740", lidar)
+            result = asyncio.run(run_demo(cfg, vehicle_url=url, timeout_s=300.0,
+                                          truth=TruthSource("ardupilot-sitl", sitl.truth_url), lidar_bridge=bridge))
+    finally:
+        sitl.stop()
+    print(result.summary())
+    print("sensors:", result.report.sensors, "bridge sent", bridge.sent, bridge.error)
+    assert any("the map's obstacles are not used" in text for _, _, text in result.report.events)
+    assert len(result.targets_reached) == result.targets_total == 5
+    assert result.min_clearance_truth >= 0.0
+    assert result.report.sensors["scans"] > 300 and not result.report.sensors["malformed"]
+    # every scan the service used came from the lidar: the autopilot sent none of its own
+    assert result.report.sensors["scans"] <= bridge.sent
+    assert result.report.final_mode in HOLD[autopilot]
+
+
 # -------------------------------------------------------------------------- link
 @pytest.mark.parametrize("autopilot", AUTOPILOTS)
 @pytest.mark.parametrize("direction", ["both", "down", "up"])

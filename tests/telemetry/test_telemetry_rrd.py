@@ -3,6 +3,7 @@ reader and holds every entity with plausible values."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import numpy as np
@@ -153,3 +154,30 @@ def test_flight_log_holds_the_papers_quantities_at_20_hz(saved) -> None:
     assert set(log.labels["condition"]) == {"CBF"} and set(log.labels["mode"]) == {"both"}
     assert np.all(log["min_barrier"] >= -1e-6)
     assert set(np.unique(log["contact"])) <= {0.0, 1.0}
+
+
+def test_a_range_scan_is_drawn_on_the_map_view(tmp_path: Path) -> None:
+    """Issue 13: the scan's returns and its barrier discs (virtual ones apart) in the .rrd."""
+    from companion.maps import load_map
+
+    rrd = tmp_path / "scan.rrd"
+    hallway = load_map("paper_hallway")
+    returns = np.array([[2.0, 1.0], [2.0, 1.2], [2.1, 1.4]])
+    discs = np.array([[2.0, 1.0, 0.05], [2.0, 1.2, 0.05], [3.0, 1.0, 0.04]])  # the last one virtual
+    with TelemetryHub(TelemetryConfig(save=str(rrd))) as hub:
+        hub.log_map(hallway, [])
+        for k in range(3):
+            hub.log_scan(10.0 + 0.1 * k, returns + 0.01 * k, discs, 1)
+            hub.wait_ready()
+            time.sleep(0.2)  # one scan per writer step (the hub keeps the latest only)
+    assert hub.scans_logged == 3
+    content = read_rrd(rrd)
+    t, points = content.column("/world/scan/returns", "Points3D:positions")
+    assert len(t) == 3 and np.all(np.diff(t) > 0)
+    last = np.asarray(points[-1]).reshape(-1, 3)
+    np.testing.assert_allclose(last[:, :2], returns + 0.02, atol=1e-6)
+    np.testing.assert_allclose(last[:, 2], -hallway.altitude_m)
+    _, strips = content.column("/world/scan/barriers", "LineStrips3D:strips")
+    assert len(strips[-1]) == 2  # the two real discs
+    _, unknown = content.column("/world/scan/unknown", "LineStrips3D:strips")
+    assert len(unknown[-1]) == 1
