@@ -132,7 +132,7 @@ CAPABILITIES = (
 
 #: Default telemetry rates of PX4's "onboard" link (Hz): mavlink_main.cpp:1487-1543 (facts
 #: 5.4), as measured on the SITL's offboard link (SITL fact 12: ATTITUDE 99,
-#: ATTITUDE_QUATERNION and GLOBAL_POSITION_INT 49.5, DISTANCE_SENSOR 10 (SIH, down-facing), LOCAL_POSITION_NED and ODOMETRY 29.7,
+#: ATTITUDE_QUATERNION and GLOBAL_POSITION_INT 49.5, LOCAL_POSITION_NED and ODOMETRY 29.7,
 #: VFR_HUD 9.9, GPS_RAW_INT 7.9 (sent on each SIH GNSS update), EXTENDED_SYS_STATE and
 #: SYS_STATUS 4.95, HEARTBEAT and ESTIMATOR_STATUS 0.99, BATTERY_STATUS and HOME_POSITION
 #: 0.5; the ~1 % shortfall is SIH time running behind the wall clock). Not emulated: HIGHRES_IMU,
