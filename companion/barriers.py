@@ -238,7 +238,10 @@ def fill_rows(
     m = 0
     for k in range(n):
         i = candidates[k]
-        b, gx, gy, hxx, hxy, hyy = evaluate_barrier(kinds[i], px, py, data[i], r_e, field)
+        if kinds[i] == KIND_CIRCLE:  # pillars and sensor discs, many: no row view
+            b, gx, gy, hxx, hxy, hyy = circle_barrier(px, py, data[i, 0], data[i, 1], data[i, 2], r_e)
+        else:
+            b, gx, gy, hxx, hxy, hyy = evaluate_barrier(kinds[i], px, py, data[i], r_e, field)
         record[4 * n + k] = b
         record[5 * n + k] = i
         gn = math.hypot(gx, gy)

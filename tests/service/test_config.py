@@ -79,3 +79,30 @@ def test_defaults_without_any_file() -> None:
     assert cfg.control.servo_rate_hz == 1000.0 and cfg.control.setpoint_rate_hz == 50.0
     assert cfg.vehicle.url == "udpin://0.0.0.0:14540"  # where PX4 SITL sends its offboard link
     assert cfg.placement.mode.value == "start-pose" and cfg.safety.hold_timeout_s == 2.0
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ('[sensors]\nmode = "lidar"', "sensors.mode: must be one of map | sensors | map+sensors"),
+        ('[sensors]\nunknown = "maybe"', "sensors.unknown: must be blocked | free"),
+        ("[sensors]\nstale_s = 0", "sensors.stale_s: must be > 0"),
+        ("[sensors]\nkeep_s = nan", "sensors.keep_s: must be a finite number"),
+        ("[sensors]\nmax_discs = 0", "sensors.max_discs: must be an integer in 1..100000"),
+        ("[sensors]\nrange = 3", "sensors.range: unknown key"),
+    ],
+)
+def test_sensors_table_is_validated(tmp_path: Path, text: str, message: str) -> None:
+    with pytest.raises(ConfigError, match=message.replace("|", r"\|").replace("+", r"\+")):
+        load_config(write(tmp_path, text), environ={})
+
+
+def test_sensors_modes() -> None:
+    from companion.service.config import SensorsConfig
+
+    assert not SensorsConfig().uses_sensors and SensorsConfig().uses_map  # the default: the map alone
+    assert SensorsConfig(mode="sensors").uses_sensors and not SensorsConfig(mode="sensors").uses_map
+    both = SensorsConfig(mode="map+sensors")
+    assert both.uses_sensors and both.uses_map
+    cfg = load_config(ROOT / "systemd" / "config.example.toml")
+    assert cfg.sensors.mode == "map" and cfg.sensors.unknown == "blocked"

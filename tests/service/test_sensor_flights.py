@@ -45,25 +45,30 @@ def wait(seconds: float):  # type: ignore[no-untyped-def]
 
 
 @pytest.mark.parametrize(
-    ("lidar", "autopilot"),
-    [(CLEAN, "px4"), (NOISY, "px4"), (NOISY, "ardupilot")],
-    ids=["clean", "noise-3cm-dropout-5pc", "ardupilot-noisy"],
-)
-def test_a_push_at_the_wall_on_sensors_alone_never_touches_it(hallway, lidar: LidarConfig, autopilot: str) -> None:  # type: ignore[no-untyped-def]
+    ("lidar", "autopilot", "mode"),
+    [(CLEAN, "px4", "sensors"), (NOISY, "px4", "sensors"), (NOISY, "ardupilot", "sensors"),
+     (NOISY, "px4", "map+sensors")],
+    ids=["clean", "noise-3cm-dropout-5pc", "ardupilot-noisy", "map-and-sensors-noisy"],
+)  # fmt: skip
+def test_a_push_at_the_wall_on_sensors_alone_never_touches_it(hallway, lidar: LidarConfig, autopilot: str,  # type: ignore[no-untyped-def]
+                                                              mode: str) -> None:  # fmt: skip
     """Filter mode, stylus pushed north at 1.5 m/s into the north wall for 14 s; the service
     knows no map obstacle, only the lidar's scans (on ArduPilot too: the lidar speaks MAVLink
-    beside the autopilot)."""
+    beside the autopilot). In map+sensors it knows both."""
     flight = run_flight(
         hallway,
         wait(14.0),
         operator_factory=lambda perceive: WallPusher(perceive, speed=1.5, delay_s=1.0),
         control=ControlConfig(mode=CommandMode.FILTER),
         emulator={"lidar": lidar},
-        config={"sensors": {"mode": "sensors"}},
+        config={"sensors": {"mode": mode}},
         autopilot=autopilot,
     )
+    filter_ = flight.service.controller.filter
+    assert (len(filter_.barriers) > 0) == (mode == "map+sensors")  # the map's barriers only when asked
     assert flight.report is not None and flight.report.exit_code == 0, flight.report.reason
-    print(f"north max {flight.column('north').max():.3f} m, min clearance {flight.column('clearance').min():.3f} m")
+    print(f"north max {flight.column('north').max():.3f} m, min clearance {flight.column('clearance').min():.3f} m,"
+          f" lidar noise {flight.emulator.lidar.config.noise_m} m, dropout {flight.emulator.lidar.config.dropout}")
     assert flight.column("north").max() > 8.5  # it flew up to the wall (north wall at 10 m)
     assert flight.column("clearance").min() > 0.0
     assert flight.column("in_contact").max() == 0.0
