@@ -58,6 +58,15 @@ def register(subparsers: Any) -> None:
         "--autopilot", choices=["px4", "ardupilot"], default="px4",
         help="the built-in emulator's flavour (default px4)",
     )  # fmt: skip
+    demo.add_argument(
+        "--sensors", choices=["map", "sensors", "map+sensors"],
+        help="barriers from the map, from the vehicle's lidar alone (the map's obstacles hidden from the "
+        "service), or both (default: the config's, map)",
+    )  # fmt: skip
+    demo.add_argument("--lidar-noise", type=float, default=0.0, metavar="M", help="the emulator's lidar: range noise")
+    demo.add_argument(
+        "--lidar-dropout", type=float, default=0.0, metavar="P", help="the emulator's lidar: dropout probability"
+    )
     demo.add_argument("--timeout", type=float, default=240.0, help="give up after this many seconds")
     demo.add_argument("--log-level", default="warning", choices=["debug", "info", "warning", "error"])
     demo.set_defaults(func=_demo)
@@ -137,13 +146,21 @@ def _demo(args: argparse.Namespace) -> int:
     if args.mode:
         control = replace(control, mode=CommandMode(args.mode))
     config = replace(config, control=replace(control, auto_engage=True), map=args.map or config.map)
+    if args.sensors:
+        config = replace(config, sensors=replace(config.sensors, mode=args.sensors))
     rerun = args.rerun if args.rerun is not None else [["save", "haptic-cbf-demo/flight.rrd"]]
     telemetry = _telemetry(config.telemetry, rerun, args.flight_log)
     control = config.control
-    print(f"haptic-cbf demo: {config.map}, condition {control.condition.value}, mode {control.mode.value}")
+    print(f"haptic-cbf demo: {config.map}, condition {control.condition.value}, mode {control.mode.value}, "
+          f"barriers from {config.sensors.mode}")  # fmt: skip
     truth = None
     vision = None
     emulator_config = None
+    lidar = None
+    if config.sensors.uses_sensors and not args.vehicle:
+        from sim.lidar import LidarConfig
+
+        lidar = LidarConfig(noise_m=args.lidar_noise, dropout=args.lidar_dropout)
     if args.vehicle:
         from sim.sitl import parse_truth
 
@@ -164,7 +181,7 @@ def _demo(args: argparse.Namespace) -> int:
     result = asyncio.run(
         run_demo(
             config, timeout_s=args.timeout, telemetry=telemetry, vehicle_url=args.vehicle, truth=truth,
-            vision=vision, emulator_config=emulator_config,
+            vision=vision, emulator_config=emulator_config, lidar=lidar,
         )
     )  # fmt: skip
     print(result.summary())

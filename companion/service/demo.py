@@ -93,6 +93,12 @@ class DemoResult:
             f"vehicle at the end  {self.report.final_mode or 'unknown'}",
             f"exit                {self.report.exit_code} ({self.report.reason})",
         ]
+        sensors = self.report.sensors
+        if sensors:
+            malformed = sum(sensors.get("malformed", {}).values())
+            used, blind, memory = sensors.get("scans", 0), sensors.get("blind", 0), sensors.get("memory", 0)
+            lines.insert(5, f"range scans         {used} used, {blind} blind, {malformed} malformed;"
+                            f" {memory} returns remembered at the end")  # fmt: skip
         return "\n".join(lines)
 
 
