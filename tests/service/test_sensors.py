@@ -105,6 +105,16 @@ def test_garbage_and_unknown_messages_are_rejected_by_name() -> None:
     assert f.box.get() is None
 
 
+def test_out_of_range_everywhere_is_blind_too() -> None:
+    """Every sector between max_distance + 1 and UINT16_MAX: out of range, unused: all unknown."""
+    f = SensorFeed(SensorsConfig(mode="sensors"), vehicle_at(0.0, 0.0))
+    f.on_message("OBSTACLE_DISTANCE", fields([5000] * 72), now=10.0)
+    out = f.box.get()
+    assert out is not None and not math.isfinite(out.received)  # never a usable scan
+    assert f.stats.blind == 1 and f.stats.out_of_range == 72
+    assert any("range scan blind" in text for _, _, text in f.events)
+
+
 def test_all_unknown_is_blind_not_fresh_and_blocks_every_bearing() -> None:
     """UINT16_MAX everywhere: by common.xml every sector is unknown. The scan does not count as
     fresh (so it turns stale), and every bearing gets its conservative virtual disc."""
