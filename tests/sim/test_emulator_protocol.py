@@ -11,7 +11,7 @@ import struct
 from collections import Counter
 
 import pytest
-from conftest import M, MavClient, acks, fly_to_hover, step_until, texts
+from conftest import M, MavClient, _lockstep, acks, fly_to_hover, step_until, texts
 from pymavlink.dialects.v20 import common as mavlink
 
 from companion.maps import Map
@@ -570,8 +570,6 @@ def test_range_sensors_stream_as_px4_sends_them(hallway: Map) -> None:
     """Issue 13: PX4 SIH's down-facing rangefinder (DISTANCE_SENSOR, 10 Hz on the onboard link,
     as the real PX4 SIH flight showed), and the lidar's OBSTACLE_DISTANCE at its own rate in
     the format of PX4's stream (BODY_FRD, increment 0 with increment_f, 72 cm values)."""
-    from conftest import _lockstep
-
     from companion.scans import decode_obstacle_distance
     from sim.lidar import LidarConfig
 
