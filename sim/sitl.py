@@ -325,6 +325,7 @@ class LidarBridge:
         self.align_heading = align_heading
         self.sent = 0
         self.error = ""
+        self.paused = False  #: set: the lidar falls silent (a stale-scan test)
         self._link: Any = None
         self._placement: Any = None
         self._next = -math.inf
@@ -352,7 +353,7 @@ class LidarBridge:
         t, north, east, yaw = row
         if self._placement is None:  # the first fix is the boot pose: (0, 0, yaw)
             self._placement = MapPlacement.at_start_pose(self.world, 0.0, 0.0, yaw, align_heading=self.align_heading)
-        if t < self._next:
+        if t < self._next or self.paused:
             return
         self._next = max(self._next + 1.0 / self.lidar.config.rate_hz, t)
         if t - self._last_heartbeat > 1.0:

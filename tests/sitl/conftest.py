@@ -192,6 +192,7 @@ class SitlFlight:
     truth: Any
     marks: dict[str, float] = field(default_factory=dict)
     report: Any = None
+    lidar: Any = None  #: the MAVLink lidar bridge, when the flight has one
 
     def mark(self, name: str) -> float:
         self.marks[name] = time.monotonic()
@@ -215,8 +216,11 @@ def fly(
     config_changes: dict[str, Any] | None = None,
     state_file: Path | None = None,
     timeout_s: float = 240.0,
+    lidar: Any = None,
 ) -> SitlFlight:
-    """Fly ``scenario`` through the real service against ``sitl``; returns the flight."""
+    """Fly ``scenario`` through the real service against ``sitl``; returns the flight.
+    ``lidar``: a :class:`sim.lidar.LidarConfig`: a MAVLink lidar on the vehicle
+    (:class:`sim.sitl.LidarBridge` fed from the SITL's truth), as ``flight.lidar``."""
     from companion.controller import CommandMode
     from companion.maps import load_map
     from companion.service.app import Service
@@ -241,6 +245,23 @@ def fly(
         device.open()
         service = Service(cfg, device=device, map=m)
         flight = SitlFlight(service, relay, hand, sitl, truth)
+        previous_forward = truth.forward if truth is not None else None
+        if lidar is not None:
+            from sim.sitl import LidarBridge
+
+            assert truth is not None, "a lidar needs the SITL's truth"
+            bridge = LidarBridge(m, f"udpout:127.0.0.1:{service_port}", lidar)
+            bridge.open()
+            flight.lidar = bridge
+            rows = truth.rows
+
+            def forward(msg: Any) -> None:
+                if previous_forward is not None:
+                    previous_forward(msg)
+                if rows:
+                    bridge.handle_row(rows[-1])
+
+            truth.forward = forward
         stop = asyncio.Event()
         task = asyncio.create_task(service.run(stop=stop))
         try:
@@ -250,6 +271,9 @@ def fly(
                 stop.set()
             flight.report = await asyncio.wait_for(task, 60.0)
             device.close()
+            if flight.lidar is not None:
+                truth.forward = previous_forward
+                flight.lidar.close()
             await asyncio.sleep(1.0)  # the autopilot logs the last mode change
             relay.close()
         return flight

@@ -133,6 +133,41 @@ def test_hallway_on_sensors_alone(autopilot: str, run_dir) -> None:  # type: ign
     assert result.report.final_mode in HOLD[autopilot]
 
 
+@pytest.mark.parametrize("autopilot", AUTOPILOTS)
+def test_a_silent_lidar_stops_the_vehicle(autopilot: str, run_dir) -> None:  # type: ignore[no-untyped-def]
+    """Sensors mode on a real autopilot: cruising north on the lidar's barriers alone, the
+    lidar falls silent. The servo's stale-scan fault must stop the vehicle (the usual safe
+    behaviour of a servo fault), and it must stay put while the hand still pushes."""
+    from sim.lidar import LidarConfig
+
+    sitl = start(autopilot, run_dir)
+
+    async def scenario(flight: SitlFlight) -> None:
+        await cruise(flight)
+        flight.mark("silent")
+        flight.lidar.paused = True
+        await asyncio.sleep(6.0)
+        flight.mark("end")
+
+    try:
+        flight = fly(sitl, scenario, config_changes={"sensors": {"mode": "sensors"}}, lidar=LidarConfig())
+    finally:
+        sitl.stop()
+    tl = timeline(sitl)
+    silent, end = (flight.relay.to_boot(flight.marks[k]) for k in ("silent", "end"))
+    stopped = tl.stopped_after(silent, speed=0.2) - silent
+    moved = tl.travel(silent + 2.0, end)
+    show_events(flight)
+    texts = [text for _, _, text in flight.report.events]
+    print(f"{autopilot} lidar silent: stopped +{stopped:.2f} s, moved {moved:.2f} m from +2 s to the end; "
+          f"scans {flight.report.sensors}; modes {tl.modes}")  # fmt: skip
+    assert any("fault: range scan stale" in text for text in texts)
+    assert stopped <= 2.0
+    # a servo fault flies zero velocity in offboard (no position hold, unlike a link loss's
+    # Hold): the estimate's drift at hover speeds, below 0.2 m/s; the cruise would be 2.4 m
+    assert moved < 0.2 * (end - silent - 2.0)
+
+
 # -------------------------------------------------------------------------- link
 @pytest.mark.parametrize("autopilot", AUTOPILOTS)
 @pytest.mark.parametrize("direction", ["both", "down", "up"])
