@@ -422,9 +422,11 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  grid map (B-spline SDF) p50 {gg50:7.1f}  p99 {gg99:8.1f}")
     print(f"  grid / paper map p99 {gg99 / gp99:6.2f}   (<= 2)")
 
-    # Sensor barriers: the map hidden, a 72-sector lidar scan at each state plus the memory of
-    # the 10 scans before it (1 s at 10 Hz, flown back along the state's velocity), as the
-    # service's feed publishes them; the same states on the analytic map, interleaved.
+    # Sensor barriers: the map hidden, a 72-sector lidar scan plus the memory of the 10 scans
+    # before it (1 s at 10 Hz, flown back along the vehicle's velocity), as the service's feed
+    # publishes them. The servo solves one disc set for 100 ticks (scans at 10 Hz), so each
+    # set is timed on 10 states at its position (velocities and u_ref of other states), and
+    # the same 10 states on the analytic map just before: both sides see the same noise.
     from companion.scans import ObstacleMemory, coarsen_discs, decode_obstacle_distance
     from companion.service.config import SensorsConfig
     from sim.lidar import LidarConfig, PlanarLidar
@@ -432,41 +434,41 @@ def main(argv: list[str] | None = None) -> int:
     lidar = PlanarLidar(LidarConfig(noise_m=0.03, dropout=0.05), hallway, seed=5)
     fields = ("time_usec", "sensor_type", "distances", "increment", "min_distance", "max_distance", "increment_f",
               "angle_offset", "frame")  # fmt: skip
-    fs = CBFFilter(hallway.without_obstacles(), core, sensor_capacity=256 + 72)
-    sensor_states = st[: max(2000, per_size // 2)]
+    sensors = SensorsConfig()  # the feed's defaults: radius, level of detail
+    fs = CBFFilter(hallway.without_obstacles(), core, sensor_capacity=sensors.max_discs + 72)
+    groups = max(200, per_size // 20)
+    base = st[:groups]
+    motion = st[groups : groups + 10 * groups]
     disc_sets = []
-    for pos, vel, _u in sensor_states:
+    group_states = []
+    for g, (pos, vel, _u) in enumerate(base):
         memory = ObstacleMemory()
         for k in range(11):  # oldest first; the last scan is at the state
-            back = (10 - k) * 0.1
-            origin = pos - vel * back
+            origin = pos - vel * (10 - k) * 0.1
             scan = decode_obstacle_distance(dict(zip(fields, lidar.scan(origin[0], origin[1], 0.0, k * 0.1),
                                                      strict=True)))  # fmt: skip
             memory.insert(k * 0.1, (origin[0], origin[1]), scan.bearings, scan.ranges, scan.half_width_rad)
-        sensors = SensorsConfig()  # the feed's defaults: radius, level of detail
         discs, _virtual = memory.discs(1.0, (pos[0], pos[1]), sensors.radius_m)
         disc_sets.append(coarsen_discs(discs, (pos[0], pos[1]), sensors.fine_radius_m, sensors.coarse_cell_m))
-    for (pos, vel, u_ref), discs in zip(sensor_states[:300], disc_sets, strict=False):  # warm up
+        group_states.append([(pos, v, u) for _p, v, u in motion[10 * g : 10 * g + 10]])
+    for discs, states_g in zip(disc_sets[:30], group_states, strict=False):  # warm up
         fs.set_sensor_discs(discs)
-        fs.solve(pos, vel, u_ref)
+        time_full_step(fs, states_g, core)
+        time_full_step(fp, states_g, core)
     gc.collect()
     gc.freeze()
     rounds_s: list[int] = []
     rounds_q: list[int] = []
     counts: list[int] = []
-    for k in range(4):
-        idx = range(k, len(sensor_states), 4)
-        rounds_q += time_full_step(fp, [sensor_states[i] for i in idx], core)[0]
-        for i in idx:
-            pos, vel, u_ref = sensor_states[i]
-            fs.set_sensor_discs(disc_sets[i])  # (not timed: the servo does it at the scan rate)
-            counts.append(fs.sensor_count)
-            rounds_s += time_full_step(fs, [sensor_states[i]], core)[0]
+    for discs, states_g in zip(disc_sets, group_states, strict=True):
+        rounds_q += time_full_step(fp, states_g, core)[0]
+        fs.set_sensor_discs(discs)  # (not timed: the servo does it at the scan rate)
+        counts.append(fs.sensor_count)
+        rounds_s += time_full_step(fs, states_g, core)[0]
     sp50, sp99 = pct(rounds_q)
     ss50, ss99 = pct(rounds_s)
     print(f"sensor barriers (72-sector scan + 1 s of memory, 3 cm noise, 5 % dropouts, the feed's level of detail;"
-          f" {len(sensor_states)} states,"
-          f" median {np.median(counts):.0f} discs, interleaved):")  # fmt: skip
+          f" {len(disc_sets)} scans x 10 states, median {np.median(counts):.0f} discs, interleaved):")  # fmt: skip
     print(f"  paper map (analytic)   p50 {sp50:8.1f}  p99 {sp99:8.1f}")
     print(f"  sensors only           p50 {ss50:8.1f}  p99 {ss99:8.1f}")
     print(f"  sensors / paper map p99 {ss99 / sp99:6.2f}   (<= 2)")
