@@ -37,9 +37,32 @@ __all__ = ["DemoResult", "free_udp_port", "run_demo"]
 _DEFAULT_STATE_FILE = PlacementConfig().state_file
 
 
+def _ephemeral_floor() -> int:
+    """The lowest port Linux hands out as an ephemeral one (32768 if it cannot be read)."""
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range", encoding="ascii") as f:
+            return int(f.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
 def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that is free right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+    """A UDP port on 127.0.0.1 that is free right now, below the ephemeral range: a port the
+    system gave out as ephemeral could be handed to another socket (the emulator's, say)
+    before the caller binds it (a BIND_ERROR seen once in CI)."""
+    import random
+
+    top = min(_ephemeral_floor(), 65536) - 1
+    low = max(10000, top - 12000)
+    for _ in range(200):
+        port = random.randint(low, top)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:  # all taken: an ephemeral one
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
 

@@ -23,10 +23,10 @@ NAN = float("nan")
 
 
 def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that is free right now."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    """A UDP port on 127.0.0.1 that is free right now (below the ephemeral range)."""
+    from companion.service.demo import free_udp_port as below_ephemeral
+
+    return below_ephemeral()
 
 
 def free_tcp_port() -> int:
