@@ -52,7 +52,6 @@ __all__ = [
     "KIND_WALL",
     "LOG_T_CAP",
     "NO_FIELD",
-    "add_violated_rows",
     "assemble_rows",
     "circle_barrier",
     "evaluate_barrier",
@@ -298,18 +297,6 @@ def assemble_rows(
     if code < 0:
         return code, a_bind, np.empty((4, 0)), np.empty((0, 2))
     return code, a_bind, record[: 4 * m].reshape(4, m).copy(), record[4 * n : 6 * n].reshape(2, n).T.copy()
-
-
-@njit(cache=True)
-def add_violated_rows(rows: np.ndarray, x0: float, x1: float, in_set: np.ndarray, tol: float) -> int:
-    """Mark in ``in_set`` every row of ``rows`` (4, m) that u = (x0, x1) violates by more
-    than ``tol`` (m/s^2) and is not yet in the set; return how many were added."""
-    added = 0
-    for j in range(rows.shape[1]):
-        if not in_set[j] and rows[0, j] * x0 + rows[1, j] * x1 - rows[2, j] < -tol:
-            in_set[j] = True
-            added += 1
-    return added
 
 
 def rectangle_zero_set(

@@ -305,14 +305,6 @@ class ObstacleMemory:
     def __len__(self) -> int:
         return int(self._radius.shape[0])
 
-    def clear(self) -> None:
-        """Forget everything (e.g. after the estimator reset its position)."""
-        self.__init__(  # type: ignore[misc]
-            keep_s=self.keep_s, cell_m=self.cell_m, capacity=self.capacity, clear_margin_m=self.clear_margin_m,
-            unknown=self.unknown, unknown_range_m=self.unknown_range_m, unknown_hold_s=self.unknown_hold_s,
-            min_disc_m=self.min_disc_m,
-        )  # fmt: skip
-
     def _cell_keys(self, xy: np.ndarray) -> np.ndarray:
         ij = np.floor(xy / self.cell_m).astype(np.int64)
         return (ij[:, 0] << 32) ^ (ij[:, 1] & 0xFFFFFFFF)

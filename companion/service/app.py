@@ -65,7 +65,7 @@ from companion.service.config import PlacementMode, ServiceConfig
 from companion.service.link import MavsdkLink, VehicleLink, in_daemon_thread
 from companion.service.realtime import renice_process_threads, set_gil_switch_interval, set_threads_nice
 from companion.service.sdnotify import Notifier, watchdog_interval_s
-from companion.service.sensors import SensorBox, SensorFeed
+from companion.service.sensors import SCAN_MESSAGES, SensorBox, SensorFeed
 from companion.service.servo import EngageGesture, ServoLoop, TickRecord, margin_for
 from companion.service.servo_process import ServoProcess, ServoSpec, vehicle_in_map
 from companion.service.state import CommandBox, LinkStatus, PlacementBox, VehicleBox
@@ -472,7 +472,7 @@ class Service:
             )
             if self.link.autopilot == "ardupilot":  # ArduPilot streams nothing until asked
                 try:
-                    await self.link.request_message(132, 10.0)  # DISTANCE_SENSOR (its proximity sectors)
+                    await self.link.request_message(SCAN_MESSAGES["DISTANCE_SENSOR"], 10.0)  # its proximity sectors
                 except LinkError as exc:
                     self._event("warning", f"requesting DISTANCE_SENSOR at 10 Hz: {exc}")
         await self._check_failsafe_params()

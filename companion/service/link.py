@@ -43,6 +43,7 @@ import numpy as np
 from companion.errors import LinkError
 from companion.service.autopilots import AutopilotQuirks, quirks_for
 from companion.service.realtime import promote_current_thread
+from companion.service.sensors import SCAN_MESSAGES
 from companion.service.state import VehicleBox
 
 __all__ = ["CommandAck", "Health", "MavsdkLink", "VehicleLink", "in_daemon_thread"]
@@ -417,7 +418,7 @@ class MavsdkLink(VehicleLink):
                 except Exception:  # a bug in the feed must not end MAVSDK's callback thread
                     log.exception("range-sensor feed failed on %s", name)
 
-            for name in ("OBSTACLE_DISTANCE", "DISTANCE_SENSOR"):
+            for name in SCAN_MESSAGES:
                 direct.subscribe_message(name, scan)
 
     # ---------------------------------------------------------------- queries

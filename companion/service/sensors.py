@@ -37,6 +37,7 @@ from companion.scans import (
     coarsen_discs,
     decode_distance_sensor,
     decode_obstacle_distance,
+    map_bearings,
 )
 from companion.service.config import SensorsConfig
 from companion.service.state import VehicleBox
@@ -191,7 +192,7 @@ class SensorFeed:
         t_meas = min(sync.local_time(scan.time_s, now), now)
         dt = t_meas - snap.received
         origin = (float(snap.position[0] + snap.velocity[0] * dt), float(snap.position[1] + snap.velocity[1] * dt))
-        bearings = scan.bearings + (snap.yaw if scan.body_frame else 0.0)
+        bearings = map_bearings(scan, snap.yaw, 0.0)  # the memory's frame is the autopilot's local one
         self.stats.out_of_range += scan.out_of_range
         usable = scan.measured > 0
         if not usable:
