@@ -118,6 +118,8 @@ class ServiceReport:
     events: list[tuple[float, str, str]] = field(default_factory=list)
     #: the range-sensor feed's counts (sensors modes): scans, blind, malformed by field, ...
     sensors: dict[str, Any] = field(default_factory=dict)
+    #: why hand control ended while flying, in order ("link lost", "event loop stalled", ...)
+    hand_control_ends: list[str] = field(default_factory=list)
 
 
 class LoopWatchdog:
@@ -699,6 +701,7 @@ class Service:
         """Back to HOLD: the operator must re-engage; the servo re-centres first."""
         if self.phase in (FlightPhase.PRIMING, FlightPhase.OFFBOARD):
             self.phase = FlightPhase.HOLD
+            self.report.hand_control_ends.append(why)
         self.link_status.offboard = False
         self._engage_requested.clear()
         self._hold_wanted = self._hold_wanted or need_hold_on_return

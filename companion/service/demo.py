@@ -86,6 +86,7 @@ class DemoResult:
     ground_truth: np.ndarray | None = None
     estimate: np.ndarray | None = None  #: (N, 3) monotonic s, map north, map east (reported)
     emulator: Any = None
+    reengagements: list[str] = field(default_factory=list)  #: why hand control had ended, each time
 
     @property
     def touched(self) -> bool:
@@ -113,6 +114,8 @@ class DemoResult:
             f"setpoints sent      {self.report.setpoints_sent}",
             f"faults              {self.report.faults or 'none'}",
             f"refusals            {'; '.join(self.report.refusals) or 'none'}",
+            f"re-engaged          {len(self.reengagements)} time(s)"
+            + (f" ({'; '.join(self.reengagements)})" if self.reengagements else ""),
             f"vehicle at the end  {self.report.final_mode or 'unknown'}",
             f"exit                {self.report.exit_code} ({self.report.reason})",
         ]
@@ -146,6 +149,8 @@ async def run_demo(
     world: Map | None = None,
     lidar: Any = None,
     lidar_bridge: Any = None,
+    reengage_after_s: float | None = 3.0,
+    on_service: Callable[[Service], None] | None = None,
 ) -> DemoResult:
     """Fly one demo flight; returns when the pilot has reached every target (or timeout).
 
@@ -159,6 +164,11 @@ async def run_demo(
     service and the pilot use ``map`` (e.g. the world's rasterised occupancy grid).
     ``lidar``: a :class:`sim.lidar.LidarConfig` for the built-in vehicle; in the sensors modes
     it carries the default one unless told otherwise (the service then sees only its scans).
+    ``reengage_after_s``: when hand control ends on its own (link lost, a stuck event loop,
+    setpoints not followed, a failsafe) and the vehicle holds, the simulated operator
+    re-engages after this long (s), as a person would with the button gesture; each time is
+    counted in :attr:`DemoResult.reengagements`. None: the operator never re-engages.
+    ``on_service``: called with the service once it exists, before it runs (tests watch it).
     ``lidar_bridge``: with ``truth``, a :class:`sim.sitl.LidarBridge` fed from that truth (the
     external autopilot's vehicle carries a MAVLink lidar)."""
     from drivers import create_device
@@ -247,6 +257,8 @@ async def run_demo(
         device.open()
         service = Service(cfg, device=device, map=m, telemetry=telemetry)
     service_ref.append(service)
+    if on_service is not None:
+        on_service(service)
 
     def progress() -> tuple[list[int], bool]:
         """The pilot's targets reached so far, and whether it is done."""
@@ -262,9 +274,27 @@ async def run_demo(
     interactive = sys.stdout.isatty()
     announced = 0
 
+    reengagements: list[str] = []
+    held_since = math.nan
+    flown = False
+
     async def watch() -> None:
-        nonlocal announced
+        nonlocal announced, held_since, flown
         while time.monotonic() - started < timeout_s:
+            phase = service.phase.value
+            flown = flown or phase == "offboard"
+            if flown and phase == "hold" and reengage_after_s is not None and not progress()[1]:
+                if not math.isfinite(held_since):
+                    held_since = time.monotonic()
+                elif time.monotonic() - held_since >= reengage_after_s:
+                    # the operator sees the vehicle holding and re-engages (the button gesture)
+                    held_since = math.nan
+                    ends = service.report.hand_control_ends
+                    reengagements.append(ends[-1] if ends else "hold")
+                    print(f"  re-engaging after a hold ({reengagements[-1]})", flush=True)
+                    service.request_engage()
+            else:
+                held_since = math.nan
             placed = service.vehicle_in_map()
             if placed is not None and service.phase.value in ("offboard", "priming", "hold"):
                 estimate.append((time.monotonic(), float(placed[0][0]), float(placed[0][1])))
@@ -312,6 +342,7 @@ async def run_demo(
         targets_reached=progress()[0] if pilot is not None else list(final_progress[0]),
         targets_total=len(m.targets),
         flight_time_s=time.monotonic() - started,
+        reengagements=reengagements,
     )
     est = np.array(estimate, dtype=float).reshape(-1, 3)
     result.estimate = est
