@@ -1,15 +1,16 @@
 """Benchmark of the simulated user study (sim/study.py).
 
-1. The full study (12 subjects x 3 conditions x 8 trials) at the benchmark rate (servo
-   ``--servo-hz``, physics >= ``--min-physics-hz``) with all workers, then with one worker
-   in the same run: wall times and speed-up. Target: <= 60 s.
-2. Rate check on a subset (``--subset-subjects`` x ``--subset-trials`` x 3 conditions,
-   the same seeds): the benchmark rate against the service's 1 kHz. Per metric, the mean
-   paired difference (low rate - 1 kHz) with its 95 % CI, against the between-trial
-   standard deviation (the noise the study's statistics work with); outcomes compared
-   trial by trial. The 1 kHz full-study time is extrapolated from the subset.
+1. The default study, as ``haptic-cbf study`` runs it (12 subjects x 3 conditions x 8
+   trials at the calibrated 25 Hz servo / 50 Hz physics), on all workers. Target: <= 60 s
+   on 2 cores. ``--serial`` adds a one-worker run for the speed-up.
+2. The same full study at the service's 1 kHz, and the two side by side: the paper's seven
+   findings at each rate, outcomes trial by trial (same seeds), and the differences
+   (1 kHz - 25 Hz) of failures per condition, of the log failure-rate ratios and of each
+   metric's condition means, with 95 % CIs from a bootstrap over subjects.
+3. A 5x larger study (60 subjects) on the local executor and on Ray with the same CPUs:
+   wall times and Ray's speed-up over local.
 
-Usage: ``.venv/bin/python benchmarks/bench_study.py [--skip-serial] [--skip-rates] [--json out.json]``
+Usage: ``.venv/bin/python benchmarks/bench_study.py [--serial] [--skip-rates] [--skip-ray] [--json out.json]``
 """
 
 from __future__ import annotations
@@ -56,89 +57,140 @@ def _run_local(cfg: StudyConfig, workers: int, progress: bool = False) -> tuple[
     return result, _children_cpu() - before
 
 
-def rate_check(servo_hz: float, min_physics_hz: float, subjects: int, trials: int, workers: int) -> dict[str, Any]:
-    """Same subset at the benchmark rate and at 1 kHz; paired comparison."""
-    low_cfg = StudyConfig(subjects=subjects, trials=trials, servo_hz=servo_hz, min_physics_hz=min_physics_hz)
-    ref_cfg = StudyConfig(subjects=subjects, trials=trials, servo_hz=1000.0)
-    low = _run_local(low_cfg, workers)[0]
-    ref = _run_local(ref_cfg, workers)[0]
-    key = [(r["subject"], r["condition"], r["trial"]) for r in ref.rows]
-    low_by = {(r["subject"], r["condition"], r["trial"]): r for r in low.rows}
-    pairs = [(low_by[k], r) for k, r in zip(key, ref.rows, strict=True)]
-    same_outcome = sum(a["outcome"] == b["outcome"] for a, b in pairs)
-    both_ok = [(a, b) for a, b in pairs if a["outcome"] == b["outcome"] == "success"]
-    metrics: dict[str, Any] = {}
-    for m in METRIC_NAMES:
-        d = np.array([a[m] - b[m] for a, b in both_ok])
-        sd = float(np.std([b[m] for _, b in both_ok], ddof=1)) if len(both_ok) > 1 else math.nan
-        half = 1.96 * float(np.std(d, ddof=1)) / math.sqrt(len(d)) if len(d) > 1 else math.nan
-        metrics[m] = {
-            "mean_diff": float(d.mean()) if len(d) else math.nan,
-            "ci95": [float(d.mean()) - half, float(d.mean()) + half] if len(d) else [math.nan, math.nan],
-            "mean_abs_diff": float(np.abs(d).mean()) if len(d) else math.nan,
-            "between_trial_sd": sd,
-            "ref_mean": float(np.mean([b[m] for _, b in both_ok])) if both_ok else math.nan,
-        }
-    return {
-        "trials": len(pairs),
-        "same_outcome": same_outcome,
-        "failures_low": low.failures(),
-        "failures_1khz": ref.failures(),
-        "wall_low_s": low.wall_s,
-        "wall_1khz_s": ref.wall_s,
-        "metrics": metrics,
-    }
+def _by_key(rows: list[dict[str, Any]]) -> dict[tuple[int, str, int], dict[str, Any]]:
+    return {(r["subject"], r["condition"], r["trial"]): r for r in rows}
+
+
+def rate_comparison(low: StudyResult, ref: StudyResult, reps: int = 2000, seed: int = 0) -> dict[str, Any]:
+    """The full study at the calibrated rate against 1 kHz, trial by trial (same seeds).
+
+    Differences are 1 kHz minus the calibrated rate, with 95 % CIs from a bootstrap over
+    subjects (the study's unit): failures per condition, the log failure-rate ratios
+    behind findings 2-4, and each metric's condition mean over successful trials."""
+    conds = list(low.failures())
+    a, b = _by_key(low.rows), _by_key(ref.rows)
+    keys = sorted(a)
+    subjects = sorted({k[0] for k in keys})
+    same_outcome = sum(a[k]["outcome"] == b[k]["outcome"] for k in keys)
+    fail = {name: np.array([[sum(bool(rows[k]["failed"]) for k in keys if k[0] == s and k[1] == c) for c in conds]
+                            for s in subjects], dtype=float) for name, rows in (("low", a), ("ref", b))}  # fmt: skip
+    metric_sum = {}
+    for name, rows in (("low", a), ("ref", b)):
+        for m in METRIC_NAMES:
+            arr = np.full((len(subjects), len(conds), 2), 0.0)  # sum, count of successes
+            for k in keys:
+                r = rows[k]
+                if r["outcome"] == "success":
+                    arr[subjects.index(k[0]), conds.index(k[1])] += (r[m], 1.0)
+            metric_sum[(name, m)] = arr
+    rng = np.random.default_rng(seed)
+    pairs = [("CBF", "N"), ("CBF", "PRF"), ("PRF", "N")]
+
+    def stats(idx: np.ndarray) -> dict[str, float]:
+        out: dict[str, float] = {}
+        for j, c in enumerate(conds):
+            out[f"failures {c}"] = fail["ref"][idx, j].sum() - fail["low"][idx, j].sum()
+        for x, y in pairs:
+            if x in conds and y in conds:
+                i, j = conds.index(x), conds.index(y)
+
+                def log_rr(f: np.ndarray, i: int = i, j: int = j) -> float:
+                    return math.log((f[idx, i].sum() + 0.5) / (f[idx, j].sum() + 0.5))
+
+                out[f"log RR {x}/{y}"] = log_rr(fail["ref"]) - log_rr(fail["low"])
+        for m in METRIC_NAMES:
+            for j, c in enumerate(conds):
+                lo_s, ref_s = metric_sum[("low", m)][idx, j].sum(axis=0), metric_sum[("ref", m)][idx, j].sum(axis=0)
+                out[f"{m} {c}"] = ref_s[0] / max(ref_s[1], 1) - lo_s[0] / max(lo_s[1], 1)
+        return out
+
+    point = stats(np.arange(len(subjects)))
+    boot = [stats(rng.integers(0, len(subjects), len(subjects))) for _ in range(reps)]
+    ci = {k: (float(np.percentile([bb[k] for bb in boot], 2.5)), float(np.percentile([bb[k] for bb in boot], 97.5)))
+          for k in point}  # fmt: skip
+    return {"trials": len(keys), "same_outcome": same_outcome, "diff": point, "ci95": ci}
+
+
+def _findings(result: StudyResult) -> list[Any]:
+    from sim.findings import judge_findings
+    from sim.stats import analyse
+
+    return judge_findings(analyse(result.rows, [c.value for c in result.config.conditions]))
+
+
+def _print_side_by_side(low: StudyResult, ref: StudyResult, cmp: dict[str, Any]) -> None:
+    fl, fr = _findings(low), _findings(ref)
+    lo_hz, ref_hz = low.config.servo_hz, ref.config.servo_hz
+    print(f"\nthe paper's findings, {lo_hz:g} Hz (calibrated) | {ref_hz:g} Hz, side by side:")
+    for a, b in zip(fl, fr, strict=True):
+        mark_a, mark_b = ("yes" if f.reproduced else "no" for f in (a, b))
+        print(f"  {a.key:18s} {mark_a:3s} {a.this_run:60.60s} | {mark_b:3s} {b.this_run:.60s}")
+    print(f"  reproduced: {sum(f.reproduced for f in fl)}/7 at {lo_hz:g} Hz, {sum(f.reproduced for f in fr)}/7 at "
+          f"{ref_hz:g} Hz")  # fmt: skip
+    print(f"same outcome in {cmp['same_outcome']}/{cmp['trials']} trials; differences ({ref_hz:g} Hz - {lo_hz:g} Hz), "
+          "95 % CI over subjects (bootstrap):")  # fmt: skip
+    for k, v in cmp["diff"].items():
+        lo, hi = cmp["ci95"][k]
+        print(f"  {k:22s} {v:+8.3f}  ({lo:+.3f} .. {hi:+.3f}){'' if lo <= 0.0 <= hi else '  *'}")
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--servo-hz", type=float, default=25.0)
-    ap.add_argument("--min-physics-hz", type=float, default=50.0)
     ap.add_argument("--workers", type=int, default=os.cpu_count() or 1)
-    ap.add_argument("--subset-subjects", type=int, default=4)
-    ap.add_argument("--subset-trials", type=int, default=2)
-    ap.add_argument("--skip-serial", action="store_true", help="no one-worker run (no speed-up figure)")
-    ap.add_argument("--skip-rates", action="store_true", help="no 1 kHz subset comparison")
+    ap.add_argument("--serial", action="store_true", help="also run the study on one worker (speed-up figure)")
+    ap.add_argument("--skip-rates", action="store_true", help="no full study at 1 kHz")
+    ap.add_argument("--skip-ray", action="store_true", help="no 5x study on Ray")
+    ap.add_argument("--ray-scale", type=int, default=5, help="the Ray comparison's study size, x the default (5)")
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
     args = ap.parse_args()
-    res: dict[str, Any] = {"servo_hz": args.servo_hz, "min_physics_hz": args.min_physics_hz, "cpus": os.cpu_count()}
-    cfg = StudyConfig(servo_hz=args.servo_hz, min_physics_hz=args.min_physics_hz)
+    cfg = StudyConfig()  # the default: the calibrated rates
+    res: dict[str, Any] = {"servo_hz": cfg.servo_hz, "min_physics_hz": cfg.min_physics_hz, "cpus": os.cpu_count()}
     t0 = time.perf_counter()
     res["loadavg_before"] = os.getloadavg()
     par, par_cpu = _run_local(cfg, args.workers, progress=True)
-    res["loadavg_after_parallel"] = os.getloadavg()
-    res["parallel"] = _summary(par)
-    res["parallel_worker_cpu_s"] = par_cpu
-    res["parallel_ideal_wall_s"] = par_cpu / args.workers
-    print(f"full study {len(par.rows)} trials, {args.workers} workers: {par.wall_s:.1f} s "
-          f"(target <= 60 s) failures {par.failures()}; load average {res['loadavg_before'][0]:.1f} before, "
-          f"{res['loadavg_after_parallel'][0]:.1f} after; workers used {par_cpu:.1f} CPU s, i.e. "
-          f"{par_cpu / args.workers:.1f} s on {args.workers} dedicated cores")  # fmt: skip
-    if not args.skip_serial:
+    res["default"] = _summary(par)
+    res["default_worker_cpu_s"] = par_cpu
+    print(f"default study ({cfg.servo_hz:g} Hz servo, physics >= {cfg.min_physics_hz:g} Hz), {len(par.rows)} trials, "
+          f"{args.workers} workers: {par.wall_s:.1f} s (target <= 60 s); failures {par.failures()}; load average "
+          f"{res['loadavg_before'][0]:.1f} before; the workers used {par_cpu:.1f} CPU s")  # fmt: skip
+    if args.serial:
         cpu0 = time.process_time()
         ser = run_study(cfg, SerialExecutor(), progress=True)
-        cpu = time.process_time() - cpu0
-        res["serial"] = _summary(ser)
-        res["serial_cpu_s"] = cpu
-        res["speedup"] = ser.wall_s / par.wall_s
-        same = ser.rows == par.rows
-        res["serial_rows_identical"] = same
-        print(f"one worker: {ser.wall_s:.1f} s wall, {cpu:.1f} s CPU (a dedicated core; the machine is shared); "
-              f"speed-up {res['speedup']:.2f}x; identical tables: {same}; "
-              f"ideal {args.workers}-worker wall {cpu / args.workers:.1f} s")  # fmt: skip
+        res["serial_wall_s"] = ser.wall_s
+        res["serial_speedup"] = ser.wall_s / par.wall_s
+        print(f"one worker: {ser.wall_s:.1f} s ({time.process_time() - cpu0:.1f} CPU s); speed-up "
+              f"{res['serial_speedup']:.2f}x; identical tables: {ser.rows == par.rows}")  # fmt: skip
     if not args.skip_rates:
-        rc = rate_check(args.servo_hz, args.min_physics_hz, args.subset_subjects, args.subset_trials, args.workers)
-        res["rate_check"] = rc
-        n_full = len(par.rows)
-        res["full_1khz_estimate_s"] = rc["wall_1khz_s"] / rc["trials"] * n_full
-        print(f"rate check on {rc['trials']} trials: same outcome {rc['same_outcome']}/{rc['trials']}; "
-              f"failures {rc['failures_low']} vs 1 kHz {rc['failures_1khz']}; "
-              f"wall {rc['wall_low_s']:.1f} s vs {rc['wall_1khz_s']:.1f} s at 1 kHz")  # fmt: skip
-        for m, v in rc["metrics"].items():
-            print(f"  {m:12s} 1 kHz mean {v['ref_mean']:.3f}; diff {v['mean_diff']:+.3f} "
-                  f"(95% CI {v['ci95'][0]:+.3f}..{v['ci95'][1]:+.3f}), |diff| {v['mean_abs_diff']:.3f}, "
-                  f"between-trial sd {v['between_trial_sd']:.3f}")  # fmt: skip
-        print(f"full study at 1 kHz, estimated from the subset: {res['full_1khz_estimate_s']:.0f} s")
+        ref_cfg = StudyConfig(servo_hz=1000.0, min_physics_hz=100.0)
+        ref, ref_cpu = _run_local(ref_cfg, args.workers, progress=True)
+        res["1khz"] = _summary(ref)
+        print(f"the same study at 1 kHz: {ref.wall_s:.1f} s ({ref_cpu:.0f} CPU s); failures {ref.failures()}; "
+              f"{ref.wall_s / par.wall_s:.1f}x the calibrated rate's time")  # fmt: skip
+        cmp = rate_comparison(par, ref)
+        res["rate_comparison"] = cmp
+        _print_side_by_side(par, ref, cmp)
+    if not args.skip_ray:
+        try:
+            from sim.study import RayExecutor
+        except ImportError:  # pragma: no cover
+            RayExecutor = None  # type: ignore[assignment,misc]
+        big = StudyConfig(subjects=cfg.subjects * args.ray_scale)
+        local, _ = _run_local(big, args.workers)
+        ray_ex = RayExecutor(workers=args.workers) if RayExecutor is not None else None
+        if ray_ex is None:
+            print("ray is not installed: pip install -e '.[ray]'")
+        else:
+            try:
+                remote = run_study(big, ray_ex, progress=False)
+            finally:
+                ray_ex.close()
+            res["ray"] = {"trials": len(big_rows := remote.rows), "local_wall_s": local.wall_s,
+                          "ray_wall_s": remote.wall_s, "speedup_ray_over_local": local.wall_s / remote.wall_s,
+                          "identical": remote.rows == local.rows}  # fmt: skip
+            print(f"{args.ray_scale}x study ({len(big_rows)} trials): local {args.workers} workers "
+                  f"{local.wall_s:.1f} s, "
+                  f"Ray {remote.workers} CPUs {remote.wall_s:.1f} s: Ray's speed-up over local "
+                  f"{local.wall_s / remote.wall_s:.2f}x; identical tables: {remote.rows == local.rows}")  # fmt: skip
     res["total_s"] = time.perf_counter() - t0
     if args.json is not None:
         args.json.write_text(json.dumps(res, indent=2, default=str))

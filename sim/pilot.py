@@ -19,12 +19,15 @@ Pipeline per visual update (every ``update_period_s`` = 40 ms, 25 Hz)::
     v_des --(body frame, dead-zone + gain, known centring spring, motor noise)--> intent
     attention lapse: the intent is frozen (the hand keeps its posture) for its duration
 
-Per device period the hand force is ``F = k_h (intent - x) - c_h x_dot`` in the
-horizontal plane and holds the stylus at the plane height vertically.
+Per device period the hand force is ``F = k (intent - x) - c x_dot + F_corr`` in the
+horizontal plane (k, c: the hand's stiffness and damping, raised by co-contraction;
+F_corr: the correction against a distrusted cue; see "The response to force" below) and
+holds the stylus at the plane height vertically.
 
 Where each parameter comes from (per-subject values are drawn from :class:`Population`
-with a seed; the medians marked *calibrated* were tuned on condition N only, see
-"Calibration" below; everything else comes from the literature or the paper):
+with a seed; the values marked *calibrated* were tuned on condition N (the base pilot)
+or PRF (the response to force), see "Calibration" below; everything else comes from the
+literature or the paper):
 
 - ``reaction_s`` ~ N(0.25, 0.04) s, clipped [0.15, 0.40]: visuomotor delay of manual
   tracking, McRuer's crossover model tau_e ~ 0.2-0.35 s (McRuer & Jex 1967).
@@ -65,31 +68,95 @@ with a seed; the medians marked *calibrated* were tuned on condition N only, see
 The pilot never yaws: at the paper's 0.038 rad/s a 90 deg turn takes 41 s, longer than a
 trial, so like most subjects it translates sideways with the stylus (fixed heading).
 
-Calibration (condition N only, 12 subjects x 8 trials, seed 0, the paper's map, servo
-25 Hz / physics 50 Hz, the benchmark's rates): the two *calibrated* medians were searched
-on a grid so that condition N gives about 23 of 96 crashes (paper: 23). Crashes in N
-(failures of 96 | mean T_trial of successes):
+The response to force (:class:`ForceResponse`; the same for every subject). A hand that
+is only a spring yields to every force, so any force that points away from walls can only
+help; the paper's subjects failed as often with PRF as without haptics and travelled
+further. People respond to a force cue in three ways the model adds, each on the *cue*:
+the rendered force less the device springs the pilot has learnt (device plane, N). With
+no force (condition N) none of them acts, so condition N is the base pilot unchanged.
 
-    v_pref | pos_noise_m   0.070       0.072       0.075       0.080
-    1.30                   15 | 32.1   -           -           26 | 32.8
-    1.35                   -           22 | 31.8   26 | 31.9   -
-    1.40                   18 | 31.1   -           -           35 | 32.5
+- **Co-contraction** (``cocontraction_*``, ``expectation_tau_s``): the hand stiffens when
+  the force departs from what it has come to expect, and relaxes as the force becomes
+  expected. Stiffness ``hand_k (1 + g min(|cue - expected| / F_ref, 1))``, damping scaled
+  to keep the damping ratio; g = 0.5, F_ref = 1 N, rise 0.07 s, relax 1 s, expectation a
+  1 s running mean of the cue. People raise arm impedance against unpredictable forces
+  and lower it as an internal model forms (Burdet et al. 2001, Nature 414:446; Franklin
+  et al. 2003, J Neurophysiol 90:3270); co-contraction doubles endpoint stiffness and more
+  (Perreault et al. 2004, Exp Brain Res 157:507); the rise is at reflex latency, 50-100
+  ms (long-latency stretch response, Pruszynski & Scott 2012, Exp Brain Res 218:341).
+  Not calibrated.
+- **Correction after a reaction time** (``correction_*``): the pilot pushes back against
+  the cue it felt ``correction_delay_s`` = 0.15 s ago, building up with tau 0.2 s, as far
+  as it distrusts the device: ``F_corr -> -g_c (1 - trust) cue(t - 0.15 s)``, g_c = 1
+  (in the steady state a distrusted cue is cancelled, as people hold a posture against a
+  steady load). Voluntary responses to a force perturbation start 100-150 ms after its
+  onset (Lee & Tatton 1975, Can J Neurol Sci 2:285; Pruszynski & Scott 2012). Not
+  calibrated.
+- **Trust and attention** (``trust_*``, ``notice_n``, ``explain_horizon_s``,
+  ``distraction_*``): at every visual update a cue of at least ``notice_n`` = 0.25 N (a
+  Weber fraction of ~10 % of the 2-3 N the hand exerts; Jones 1989, Perception 18:681) is
+  judged against the pilot's own view. It is *warranted* if it opposes (by more than
+  100 deg) a motion, the vehicle's or the one the pilot now commands, that reaches a
+  surface within ``explain_horizon_s`` = 3 s (time-to-contact judgements, Lee 1976; the
+  2-3 s of forward-collision warnings), or if the pilot is inside its own wall reflex;
+  otherwise it is *needless* (a false alarm). Trust rises on warranted cues (0.5 /s) and
+  falls on needless ones (``trust_loss_per_s``, *calibrated*): trust follows the
+  reliability an operator experiences (Lee & Moray 1992, Ergonomics 35:1243; Lee & See
+  2004, Human Factors 46:50), and compliance falls with false alarms ("cry wolf",
+  Breznitz 1984; Bliss et al. 1995, Ergonomics 38:2300). A needless cue from a device the
+  pilot distrusts also draws its eyes from the view to check: its perception noise is
+  multiplied by ``1 + distraction_gain x (1 - trust)`` (*calibrated*), decaying with
+  ``distraction_tau_s`` (*calibrated*). False-alarm-prone automation degrades the
+  concurrent task, in UAV control too (Dixon & Wickens 2006, Human Factors 48:474; Dixon
+  et al. 2007, Human Factors 49:564); tactile cues capture attention (Spence & Ho 2008,
+  IEEE Trans Haptics 1:121).
 
-(A first version with a 0.5 m minimum aim distance crashed 36/96 at 1.45 / 0.08; the
-1.0 m minimum, Land & Horwood's far point, brought that to 28 before the grid above.)
-Chosen: v_pref 1.35 m/s, pos_noise 0.072 m (22 crashes). Drawing other subjects moves
-the count a lot: 1.35 / 0.075 gives 26 with seed 0 and 15 with seed 1, more than the
-Poisson noise sqrt(23) ~ 5 of the paper's own count. T_trial hardly moves with v_pref
-(corners and targets cap the speed) and was not tuned: the paper gives T_trial only in its Fig. 4, not as a
-number, so the model's ~32 s (V_avg ~1.1 m/s on the 32 m route, D_total ~36 m) is a
-prediction too, near the 0.5-1 m/s the :mod:`sim.vehicle` note assumes. The lapse rate
-was not tuned (crashed and safe trials had the same number of lapses, ~1 per trial); the
-crashes come mostly from noisy perception while flying sideways or backwards along the
-east lane, and from overshoot at the corners. PRF and CBF were then run with the same
-population unchanged; their outcomes are predictions (see the report). At the time of
-writing (core defaults incl. the 0.1 m CBF margin, seed 0, 25/50 Hz) they were PRF 10
-and CBF 5 failures of 96 (paper: 25 and 3): the model reproduces CBF's benefit but
-predicts that PRF helps too, unlike the paper's subjects.
+Calibration (``python -m sim.calibrate``: 12 subjects x 8 trials, seed 0, the paper's
+map, servo 25 Hz / physics 50 Hz, the study's default rates; CBF is never run). Which
+condition informed which parameter:
+
+- **Stage 1, condition N -> the base pilot.** The medians of ``v_pref`` and
+  ``pos_noise_m`` on a grid, loss |failures - 23| (the paper's 23 of 96). With no force,
+  nothing of the force response acts. N failures of 96 | mean T_trial of successes (s)::
+
+      v_pref | pos_noise_m   0.070       0.072       0.075
+      1.30                   15 | 32.1   18 | 32.0   19 | 32.3
+      1.35                   17 | 31.6   22 | 31.8   26 | 31.9
+      1.40                   18 | 31.1   21 | 31.2   28 | 31.6
+
+  Chosen: v_pref 1.35 m/s, pos_noise 0.072 m (22 failures). (A first version with a 0.5 m
+  minimum aim distance crashed 36/96 at 1.45 / 0.08; the 1.0 m minimum, Land & Horwood's
+  far point, brought that to 28 before this grid.) T_trial hardly moves with v_pref
+  (corners and targets cap the speed) and was not tuned. The crashes come mostly from
+  noisy perception while flying sideways or backwards along the east lane, and from
+  overshoot at the corners.
+- **Stage 2, condition PRF (against stage 1's N trials) -> the response to force.**
+  ``distraction_gain`` x ``distraction_tau_s`` x ``trust_loss_per_s`` on a grid; loss
+  |failures - 25| / 5 (the paper's 25 of 96, in Poisson s.d.) + 1 for each PRF-vs-N
+  result of the paper the run misses (D_total PRF > N significant; V_avg, T_trial and
+  T_collision n.s.). PRF failures of 96, D_total PRF - N (m), loss::
+
+      gain tau | trust loss 1/s:  1.0               2.0               4.0
+      1.0  0.5                    24 -0.45 m 3.2    22 +0.22 m 1.6    22 +0.37 m 2.6
+      1.0  1.0                    21 -0.04 m 3.8    20 +0.48 m 3.0    29 +0.34 m 1.8
+      1.5  0.5                    25 +0.17 m 1.0    22 +0.42 m 1.6    28 +0.68 m 1.6
+      1.5  1.0                    23 +0.49 m 2.4    32 +0.97 m 2.4    38 +1.03 m 5.6
+      2.0  0.5                    24 +0.86 m 1.2    34 +0.59 m 3.8    39 +1.28 m 5.8
+      2.0  1.0                    26 +0.84 m 2.2    41 +0.76 m 6.2    45 +1.80 m 7.0
+
+  Chosen: distraction gain 1.5, tau 0.5 s, trust loss 1 /s (25 failures; D_total +0.17 m,
+  n.s., the one miss). No grid point gives the paper's pair of PRF about as safe as N and
+  travelling significantly further: in this model the extra distance comes with the
+  extra noise, and with it extra crashes (the 2.0 / 0.5 / 1.0 point: D_total +0.86 m,
+  p 0.03, but T_trial +1.26 s, p 0.04).
+
+Drawing other subjects moves every count a lot: with the base pilot and a plain-spring
+hand, N gave 22, 15 and 6 failures with seeds 0, 1 and 2, more than the Poisson noise
+sqrt(23) ~ 5 of the paper's own count. The calibration is of this population (seed 0),
+as the paper's numbers are of its 12 subjects. Before the response to force (a hand that
+was a spring), the same population gave PRF 15 and CBF 8 failures: PRF helped, unlike
+the paper's subjects. The study's report shows what the calibrated model predicts for
+CBF, held out.
 """
 
 from __future__ import annotations
@@ -98,7 +165,7 @@ import itertools
 import math
 from collections import deque
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -112,6 +179,7 @@ from drivers.sim import HandAction, PaperSprings, StylusState
 from sim.collision import CollisionMap
 
 __all__ = [
+    "ForceResponse",
     "Observation",
     "Pilot",
     "PilotParams",
@@ -123,6 +191,51 @@ __all__ = [
 
 
 # ----------------------------------------------------------------------------- params
+@dataclass(frozen=True)
+class ForceResponse:
+    """How the pilot's hand responds to the device's force (units in the names): the same
+    for every subject of a population, calibrated on condition PRF (see the module
+    docstring). Field names match :class:`PilotParams`."""
+
+    cocontraction_gain: float = 0.5
+    cocontraction_ref_n: float = 1.0
+    cocontraction_rise_s: float = 0.07
+    cocontraction_relax_s: float = 1.0
+    expectation_tau_s: float = 1.0
+    correction_gain: float = 1.0
+    correction_delay_s: float = 0.15
+    correction_build_s: float = 0.2
+    trust_initial: float = 1.0
+    trust_loss_per_s: float = 1.0
+    trust_gain_per_s: float = 0.5
+    notice_n: float = 0.25
+    explain_horizon_s: float = 3.0
+    distraction_gain: float = 1.5
+    distraction_tau_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0.0):
+                raise ValueError(f"ForceResponse.{f.name}: must be a finite number >= 0, got {v!r}")
+        if self.trust_initial > 1.0 or self.correction_gain > 1.5:
+            raise ValueError("ForceResponse: trust_initial must be <= 1 and correction_gain <= 1.5")
+        for name in ("cocontraction_ref_n", "cocontraction_rise_s", "cocontraction_relax_s", "expectation_tau_s",
+                     "correction_build_s", "distraction_tau_s"):  # fmt: skip
+            if getattr(self, name) <= 0.0:
+                raise ValueError(f"ForceResponse.{name}: must be > 0")
+
+    def with_updates(self, **values: float) -> ForceResponse:
+        names = {f.name for f in fields(self)}
+        for key in values:
+            if key not in names:
+                raise ValueError(f"ForceResponse has no field {key!r}")
+        return replace(self, **values)
+
+
+_FR = ForceResponse()
+
+
 @dataclass(frozen=True)
 class PilotParams:
     """One subject's parameters (units in the names; see the module docstring)."""
@@ -146,6 +259,26 @@ class PilotParams:
     target_speed: float = 0.9  # m/s
     wall_reflex_m: float = 0.3  # m of perceived clearance below which the pilot steers away
     lookahead_min_m: float = 1.0  # m, shortest aim-point distance
+    # the response to force (see ForceResponse and the module docstring)
+    cocontraction_gain: float = _FR.cocontraction_gain  # 1: extra stiffness (fraction of hand_k) at full surprise
+    cocontraction_ref_n: float = _FR.cocontraction_ref_n  # N of unexpected force at which the stiffening saturates
+    cocontraction_rise_s: float = _FR.cocontraction_rise_s  # s
+    cocontraction_relax_s: float = _FR.cocontraction_relax_s  # s
+    expectation_tau_s: float = _FR.expectation_tau_s  # s: the force the hand has come to expect (a running mean)
+    correction_gain: float = _FR.correction_gain  # 1: fraction of a distrusted cue the pilot pushes back against
+    correction_delay_s: float = _FR.correction_delay_s  # s
+    correction_build_s: float = _FR.correction_build_s  # s
+    trust_initial: float = _FR.trust_initial  # 1
+    trust_loss_per_s: float = _FR.trust_loss_per_s  # 1/s while a cue is felt that the pilot's own view calls needless
+    trust_gain_per_s: float = _FR.trust_gain_per_s  # 1/s while a cue is felt that its view calls warranted
+    notice_n: float = _FR.notice_n  # N: a cue weaker than this is not judged
+    explain_horizon_s: float = (
+        _FR.explain_horizon_s
+    )  # s: a cue opposing a motion that reaches a surface this soon is warranted
+    distraction_gain: float = (
+        _FR.distraction_gain
+    )  # 1: extra perception noise (fraction) while a needless cue holds attention
+    distraction_tau_s: float = _FR.distraction_tau_s  # s: attention returns to the view after a needless cue
 
     def as_dict(self) -> dict[str, float]:
         return {k: float(v) for k, v in asdict(self).items()}
@@ -168,6 +301,7 @@ class Population:
     lookahead_s: tuple[float, float, float, float] = (1.0, 0.15, 0.6, 1.5)
     ttc_s: tuple[float, float, float, float] = (0.9, 0.15, 0.5, 1.4)
     start_delay_s: tuple[float, float] = (0.5, 1.5)  # uniform
+    force_response: ForceResponse = field(default_factory=ForceResponse)
 
     def with_updates(self, **values: Any) -> Population:
         """A copy with some distributions replaced (e.g. ``v_pref=(1.6, 0.15)``)."""
@@ -197,6 +331,7 @@ class Population:
             lookahead_s=norm(self.lookahead_s),
             ttc_s=norm(self.ttc_s),
             start_delay_s=float(rng.uniform(*self.start_delay_s)),
+            **asdict(self.force_response),
         )
 
 
@@ -414,6 +549,7 @@ class Observation:
 
 ObservationSource = Callable[[], Observation]
 _COS45 = math.cos(math.radians(45.0))
+_COS100 = math.cos(math.radians(100.0))
 
 
 class Pilot:
@@ -474,6 +610,22 @@ class Pilot:
         self.lapse_until = -1.0
         self.lapses = 0
         self.lapse_time = 0.0
+        # the response to force
+        self.last_t: float | None = None
+        self._last_stylus: tuple[Any, Any] | None = None
+        self.cue: tuple[float, float] = (0.0, 0.0)  # the device's force beyond the known springs (N, device x, z)
+        self.expected = (0.0, 0.0)  # the force the hand has come to expect (N)
+        self.stiffening = 0.0  # extra stiffness, a fraction of hand_k
+        self.correction = (0.0, 0.0)  # the pilot's push back against a distrusted cue (N)
+        self._dt = math.nan
+        self._a_expect = self._a_rise = self._a_relax = self._a_build = 0.0
+        self.cues: deque[tuple[float, float, float]] = deque()
+        self.trust = self.params.trust_initial
+        self.distraction = 0.0  # 0..1: how much a needless cue holds the pilot's attention
+        self.trust_sum = 0.0  # trust integrated over the attentive visual updates (s)
+        self.trust_time = 0.0
+        self.judged_s = 0.0  # time (s) a cue was felt and judged
+        self.needless_s = 0.0  # of which the pilot's own view called it needless
 
     # -- perception
     def _perceive(self, t: float) -> tuple[np.ndarray, np.ndarray, float, int] | None:
@@ -487,7 +639,9 @@ class Pilot:
         z = self.rng.standard_normal(4)
         # out of the camera's 90 deg field of view: motion not seen, position less certain
         in_view = speed < 0.2 or (math.cos(obs.yaw) * vn + math.sin(obs.yaw) * ve) >= _COS45 * speed
-        sigma = p.pos_noise_m * (1.0 if in_view else 3.0) * self._noise_gain
+        sigma = (
+            p.pos_noise_m * (1.0 if in_view else 3.0) * self._noise_gain * (1.0 + p.distraction_gain * self.distraction)
+        )
         self.noise_p = a * self.noise_p + sigma * z[:2]
         sv = p.vel_noise * speed + 0.05
         self.buffer.append((t, obs.position[:2] + self.noise_p, v + sv * z[2:], obs.yaw, obs.next_target))
@@ -524,6 +678,8 @@ class Pilot:
             self.intent = np.zeros(2)
             return
         speed = math.hypot(float(vel[0]), float(vel[1]))
+        clearance, normal = self.scene.nearest(pos)
+        clearance -= self.scene.radius
         # route progress: search a window ahead of the last progress (never past the target)
         limit = route.target_index[k] + 1
         self.progress = route.project(pos, self.progress - 10, min(self.progress + 60, limit))
@@ -547,12 +703,49 @@ class Pilot:
         free = (self.scene.ray(pos, direction, 3.0) - self.scene.radius) * (1.0 + ray_error)
         v_des = min(v_des, max(0.2, free / p.ttc_s))
         command = direction * v_des
+        self.judge_cue(pos, vel, command, yaw, clearance)
         # wall-avoid reflex from the perceived nearest wall
-        clearance, normal = self.scene.nearest(pos)
-        clearance -= self.scene.radius
         if clearance < p.wall_reflex_m:
             command = command + normal * (self.wall_reflex_gain * (p.wall_reflex_m - clearance) / p.wall_reflex_m)
         self.intent = self._stylus_for(command, yaw)
+
+    def judge_cue(self, pos: np.ndarray, vel: np.ndarray, command: np.ndarray, yaw: float, clearance_m: float) -> None:
+        """Trust and attention, updated once per visual update from the pilot's own view. A
+        cue is *warranted* when the view explains it: it opposes a motion (the vehicle's, or
+        the one the pilot now commands) that would reach a surface within
+        ``explain_horizon_s``, or the clearance is inside the pilot's own wall reflex
+        (``wall_reflex_m``). A warranted cue raises trust (``trust_gain_per_s``); a
+        *needless* one lowers it (``trust_loss_per_s``) and draws attention from the view
+        (``distraction_*``). A cue weaker than ``notice_n`` is not judged."""
+        p = self.params
+        dt = self.update_period
+        self.trust_sum += self.trust * dt
+        self.trust_time += dt
+        self.distraction *= math.exp(-dt / p.distraction_tau_s)
+        cx, cz = float(self.cue[0]), float(self.cue[1])
+        magnitude = math.hypot(cx, cz)
+        if magnitude < p.notice_n:
+            return
+        self.judged_s += dt
+        # the cue in the world: device x is body right, device -z body forward
+        c, s = math.cos(yaw), math.sin(yaw)
+        cue_world = np.array((-cz * c - cx * s, -cz * s + cx * c))
+        warranted = clearance_m < p.wall_reflex_m
+        for motion in (vel, command):
+            if warranted:
+                break
+            speed = math.hypot(float(motion[0]), float(motion[1]))
+            if speed < 0.1 or float(cue_world @ motion) > _COS100 * magnitude * speed:
+                continue  # too slow, or the cue does not oppose it (by more than 100 deg)
+            reach = self.scene.ray(pos, motion / speed, p.explain_horizon_s * speed + 0.5) - self.scene.radius
+            warranted = reach < p.explain_horizon_s * speed
+        if warranted:
+            self.trust += (1.0 - self.trust) * (1.0 - math.exp(-p.trust_gain_per_s * dt))
+        else:
+            self.needless_s += dt
+            self.trust *= math.exp(-p.trust_loss_per_s * dt)
+            # a needless cue from a device the pilot distrusts sends its eyes to check the view
+            self.distraction = max(self.distraction, 1.0 - self.trust)
 
     def _stylus_for(self, v_world: np.ndarray, yaw: float) -> np.ndarray:
         """Intended stylus (x, z) in m for a velocity command (m/s, world), with motor noise."""
@@ -564,7 +757,9 @@ class Pilot:
         speed = min(speed, tp.max_speed)
         radius = tp.dead_zone_m + speed * tp.gain_m_per_mps
         # the pilot has learnt to push against the device's light centring spring
-        radius *= (self.params.hand_k + self.springs.centring_stiffness) / self.params.hand_k
+        # (with the hand's stiffness of the moment: the pilot knows its own effort)
+        k = self.hand_stiffness
+        radius *= (k + self.springs.centring_stiffness) / k
         unit = body / math.hypot(float(body[0]), float(body[1]))
         forward, right = unit * radius
         intent = np.array((right, -forward))
@@ -572,19 +767,70 @@ class Pilot:
         return intent
 
     # -- the Operator protocol
+    def respond_to_force(self, state: StylusState) -> None:
+        """Feel the cue (the rendered force less the springs the pilot knows) and update the
+        co-contraction and the correction (exact first-order steps: the same at any rate)."""
+        p = self.params
+        t = state.t
+        dt = 0.0 if self.last_t is None else max(t - self.last_t, 0.0)
+        self.last_t = t
+        # the device rendered its springs at the stylus state of the last period
+        before = self._last_stylus or (state.position, state.velocity)
+        self._last_stylus = (state.position, state.velocity)
+        spring = self.springs.force(before[0], before[1])
+        cx = state.rendered_force[0] - spring[0]
+        cz = state.rendered_force[2] - spring[2]
+        self.cue = (cx, cz)
+        self.cues.append((t, cx, cz))
+        if dt <= 0.0:
+            return
+        if dt != self._dt:  # the first-order step factors, once per period length
+            self._dt = dt
+            self._a_expect = 1.0 - math.exp(-dt / p.expectation_tau_s)
+            self._a_rise = 1.0 - math.exp(-dt / p.cocontraction_rise_s)
+            self._a_relax = 1.0 - math.exp(-dt / p.cocontraction_relax_s)
+            self._a_build = 1.0 - math.exp(-dt / p.correction_build_s)
+        # co-contraction: stiffer as the force departs from what the hand expects
+        ex, ez = self.expected
+        surprise = math.hypot(cx - ex, cz - ez)
+        self.expected = (ex + self._a_expect * (cx - ex), ez + self._a_expect * (cz - ez))
+        goal = p.cocontraction_gain * min(surprise / p.cocontraction_ref_n, 1.0)
+        self.stiffening += (self._a_rise if goal > self.stiffening else self._a_relax) * (goal - self.stiffening)
+        # correction: push back against the cue felt correction_delay_s ago, as far as distrusted
+        cues = self.cues
+        then = t - p.correction_delay_s + 1e-9
+        while len(cues) > 1 and cues[1][0] <= then:
+            cues.popleft()
+        first = cues[0]
+        gain = -p.correction_gain * (1.0 - self.trust) if first[0] <= then else 0.0
+        fx, fz = self.correction
+        a = self._a_build
+        self.correction = (fx + a * (gain * first[1] - fx), fz + a * (gain * first[2] - fz))
+
+    @property
+    def mean_trust(self) -> float:
+        """Trust averaged over the trial's attentive visual updates (1 before any)."""
+        return self.trust_sum / self.trust_time if self.trust_time > 0 else self.trust
+
+    @property
+    def hand_stiffness(self) -> float:
+        """The hand's stiffness now (N/m): ``hand_k`` raised by co-contraction."""
+        return self.params.hand_k * (1.0 + self.stiffening)
+
     def act(self, state: StylusState) -> HandAction:
         """Hand force (N, device frame) for this device period."""
         t = state.t
+        self.respond_to_force(state)
         guard = 0
         while t + 1e-12 >= self.next_update and guard < 1000:
             self._decide(self.next_update)
             self.next_update += self.update_period
             guard += 1
-        k = self.params.hand_k
-        c = self.hand_damping
+        k = self.hand_stiffness
+        c = self.hand_damping * math.sqrt(1.0 + self.stiffening)  # the damping ratio is kept
         x, y, z = state.position
         vx, vy, vz = state.velocity
-        fx = k * (float(self.intent[0]) - x) - c * vx
-        fz = k * (float(self.intent[1]) - z) - c * vz
-        fy = k * (self.plane_height - y) - c * vy
+        fx = k * (float(self.intent[0]) - x) - c * vx + self.correction[0]
+        fz = k * (float(self.intent[1]) - z) - c * vz + self.correction[1]
+        fy = self.params.hand_k * (self.plane_height - y) - self.hand_damping * vy
         return HandAction(force=(fx, fy, fz))

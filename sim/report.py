@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from sim.findings import judge_findings
 from sim.metrics import METRIC_NAMES
 from sim.stats import Analysis, analyse, failure_table, subject_means
 
@@ -142,8 +143,14 @@ def write_report(
     setup: Mapping[str, Any] | None = None,
     calibration: str = "",
     extra_sections: Sequence[tuple[str, str]] = (),
+    held_out: Sequence[str] = ("CBF",),
+    calibration_fit: Sequence[tuple[str, str, str, str]] = (),
 ) -> Path:
-    """Write ``report.md`` and the figures into ``out_dir``; returns the report's path."""
+    """Write ``report.md`` and the figures into ``out_dir``; returns the report's path.
+
+    ``held_out``: the conditions the pilot model was not calibrated on (findings resting
+    on them are predictions); ``calibration_fit``: rows (parameter, condition that
+    informed it, target, this run) shown apart from the findings."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     df = rows.copy() if isinstance(rows, pd.DataFrame) else pd.DataFrame(list(rows))
@@ -159,6 +166,24 @@ def write_report(
         lines.append("")
     if calibration:
         lines += ["## Pilot model and calibration", "", calibration.strip(), ""]
+    if {"N", "PRF", "CBF"} <= set(conds):
+        lines += ["## The paper's findings", "",
+                  "Each finding judged in direction and significance (p < 0.05). Findings that involve "
+                  f"{', '.join(held_out) or 'no condition'} rest on conditions the pilot model was not calibrated "
+                  "on: they are predictions.", "",
+                  "| finding (paper) | this run | reproduced | rests on |", "|---|---|---|---|"]  # fmt: skip
+        findings = judge_findings(analysis, held_out)
+        for f in findings:
+            lines.append(f"| {f.paper} | {f.this_run} | {'yes' if f.reproduced else 'no'} | "
+                         f"{'held out (prediction)' if f.held_out else 'calibration conditions'} |")  # fmt: skip
+        held = [f for f in findings if f.held_out]
+        lines += ["", f"Reproduced: {sum(f.reproduced for f in findings)} of {len(findings)} "
+                  f"({sum(f.reproduced for f in held)} of the {len(held)} held-out predictions).", ""]  # fmt: skip
+    if calibration_fit:
+        lines += ["## Calibration fit (not evidence: these were tuned)", "",
+                  "| parameter | informed by | target (paper) | this run |", "|---|---|---|---|"]  # fmt: skip
+        lines += [f"| {a} | {b} | {c} | {d} |" for a, b, c, d in calibration_fit]
+        lines.append("")
     lines += ["## Failures (Fig. 3)", "", "![failures](fig3_failures.png)", ""]
     lines += ["| condition | trials | failures (this run) | failures (paper, of 96) | timeouts |",
               "|---|---|---|---|---|"]  # fmt: skip

@@ -6,7 +6,8 @@ counterbalanced order (Williams Latin square); a trial starts at the first non-z
 velocity command and ends over the last target or at a crash (``max_trial_s`` bounds it:
 outcome "timeout", not a failure).
 
-One trial in lockstep (all at ``servo_hz``, 1 kHz by default like the service)::
+One trial in lockstep (all at ``servo_hz``: 25 Hz by default, the rate the pilot model was
+calibrated at; the service runs 1 kHz)::
 
     SimDevice.read()        -> the pilot's hand acts, the stylus integrates one period
     TeleopController.step() -> velocity setpoint + force (the service's per-tick law)
@@ -52,6 +53,8 @@ from sim.pilot import Observation, Pilot, PilotParams, Population, Route, Scene,
 from sim.vehicle import Setpoint, Vehicle
 
 __all__ = [
+    "CALIBRATED_PHYSICS_HZ",
+    "CALIBRATED_SERVO_HZ",
     "LocalExecutor",
     "RayExecutor",
     "SerialExecutor",
@@ -74,6 +77,12 @@ CONDITION_CODES = {c: i for i, c in enumerate(Condition)}
 #: integrated: semi-implicit Euler of the hand (k ~ 120 N/m + the CBF loop's ~150 N/m,
 #: c ~ 9 N s/m, m ~ 0.3 kg) is unstable at 25 Hz and accurate at >= 100 Hz.
 MIN_PHYSICS_HZ = 100.0
+
+#: The rates the pilot model was calibrated at (``sim/calibrate.py``), the study's default:
+#: servo 25 Hz, physics 50 Hz. ``benchmarks/bench_study.py`` runs the full study at these
+#: and at the service's 1 kHz side by side.
+CALIBRATED_SERVO_HZ = 25.0
+CALIBRATED_PHYSICS_HZ = 50.0
 
 
 # ------------------------------------------------------------------------ protocol
@@ -108,13 +117,13 @@ class StudyConfig:
     conditions: tuple[Condition, ...] = (Condition.N, Condition.PRF, Condition.CBF)
     map_name: str = "paper_hallway"
     params: CoreParams = field(default_factory=CoreParams)
-    servo_hz: float = 1000.0
+    servo_hz: float = CALIBRATED_SERVO_HZ
     seed: int = 0
     population: Population = field(default_factory=Population)
     max_trial_s: float = 150.0
     record_hz: float = 20.0
     keep_trajectories: bool = False
-    min_physics_hz: float = MIN_PHYSICS_HZ
+    min_physics_hz: float = CALIBRATED_PHYSICS_HZ
 
     def __post_init__(self) -> None:
         if self.subjects < 1 or self.trials < 1 or not self.conditions:
@@ -351,6 +360,10 @@ def run_trial(spec: TrialSpec) -> TrialResult:
         "max_rms_force_n": rms_force,
         "continuous_force_n": continuous_force,
         "lapses": pilot.lapses,
+        "trust_end": pilot.trust,
+        "trust_mean": pilot.mean_trust,
+        "cue_judged_s": pilot.judged_s,
+        "cue_needless_s": pilot.needless_s,
         "servo_hz": spec.servo_hz,
         "physics_hz": spec.servo_hz * substeps,
         "seed": "-".join(str(s) for s in spec.seed),
@@ -421,11 +434,21 @@ class LocalExecutor:
             self._pool = None
 
 
+def _run_chunk(fn: Callable[[TrialSpec], TrialResult], specs: Sequence[TrialSpec]) -> list[TrialResult]:
+    return [fn(s) for s in specs]
+
+
 class RayExecutor:
     """Ray tasks (optional dependency ``ray``). ``address`` None starts a local Ray with
-    ``workers`` CPUs and shuts it down on :meth:`close`; otherwise connects to a cluster."""
+    ``workers`` CPUs and shuts it down on :meth:`close`; otherwise connects to a cluster.
 
-    def __init__(self, workers: int | None = None, address: str | None = None) -> None:
+    Trials go out in chunks of ``chunk`` (default: enough for ~4 chunks per CPU, at most
+    16 trials), as Ray's guide advises against tasks of a fraction of a second: one
+    trial at the calibrated rate is ~0.2 s, and one task per trial ran the 5x study at
+    0.6x the local pool's speed."""
+
+    def __init__(self, workers: int | None = None, address: str | None = None, chunk: int | None = None) -> None:
+        self.chunk = chunk
         try:
             import ray
         except ImportError as exc:  # pragma: no cover - depends on the environment
@@ -444,12 +467,14 @@ class RayExecutor:
 
     def run(self, fn: Callable[[TrialSpec], TrialResult], specs: Sequence[TrialSpec]) -> Iterator[TrialResult]:
         ray = self._ray
-        remote = ray.remote(num_cpus=1)(fn)
-        pending = [remote.remote(s) for s in specs]
+        chunk = self.chunk or max(1, min(16, math.ceil(len(specs) / (4 * self.workers))))
+        remote = ray.remote(num_cpus=1)(_run_chunk)
+        fn_ref = ray.put(fn)
+        pending = [remote.remote(fn_ref, list(specs[i : i + chunk])) for i in range(0, len(specs), chunk)]
         while pending:
             done, pending = ray.wait(pending, num_returns=1)
             for ref in done:
-                yield ray.get(ref)
+                yield from ray.get(ref)
 
     def close(self) -> None:
         """Shut down the Ray instance this executor started."""

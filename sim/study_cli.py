@@ -18,6 +18,7 @@ from typing import Any
 from companion.errors import ConfigError
 from companion.feedback import Condition
 from companion.params import CoreParams
+from sim.study import CALIBRATED_PHYSICS_HZ, CALIBRATED_SERVO_HZ
 
 __all__ = ["calibration_text", "register", "run"]
 
@@ -35,9 +36,11 @@ def register(subparsers: Any) -> None:
     p.add_argument("--conditions", default="N,PRF,CBF", help="comma-separated conditions (N,PRF,CBF)")
     p.add_argument("--map", default="paper_hallway", help="map name or TOML path (paper_hallway)")
     p.add_argument("--seed", type=int, default=0, help="seed of subjects and trials (0)")
-    p.add_argument("--servo-hz", type=float, default=1000.0, help="control-law rate, Hz (1000, like the service)")
-    p.add_argument("--min-physics-hz", type=float, default=100.0,
-                   help="lowest stylus/vehicle integration rate, Hz (100)")  # fmt: skip
+    p.add_argument("--servo-hz", type=float, default=CALIBRATED_SERVO_HZ,
+                   help=f"control-law rate, Hz ({CALIBRATED_SERVO_HZ:g}: the rate the pilot model was calibrated at; "
+                   "the service runs 1000)")  # fmt: skip
+    p.add_argument("--min-physics-hz", type=float, default=CALIBRATED_PHYSICS_HZ,
+                   help=f"lowest stylus/vehicle integration rate, Hz ({CALIBRATED_PHYSICS_HZ:g}, calibrated)")
     p.add_argument("--max-trial-s", type=float, default=150.0, help="trial time limit, s (150; 'timeout')")
     p.add_argument("--executor", choices=("local", "serial", "ray"), default="local", help="where trials run")
     p.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
@@ -98,8 +101,7 @@ def calibration_text(population: Any) -> str:
     return (
         "The pilot model and the source of each parameter are documented in `sim/pilot.py`; its "
         "calibration note:\n\n```text\n" + para + "\n```\n\n"
-        "Population used (lognormal: median, sigma of log; normal: mean, sd, lo, hi; uniform: lo, hi):\n\n"
-        + dist
+        "Population used (lognormal: median, sigma of log; normal: mean, sd, lo, hi; uniform: lo, hi):\n\n" + dist
     )
 
 
@@ -111,7 +113,8 @@ def _live(config: object, index: int) -> int:
     from sim.study import StudyConfig, run_trial, trial_specs
 
     assert isinstance(config, StudyConfig)
-    specs = trial_specs(replace(config, keep_trajectories=True))
+    # the in-process reference at the service's own 1 kHz, whatever the study's rate
+    specs = trial_specs(replace(config, keep_trajectories=True, servo_hz=1000.0, min_physics_hz=100.0))
     if not 0 <= index < len(specs):
         raise ConfigError(f"--live-trial: trial {index} does not exist (0..{len(specs) - 1})")
     spec = specs[index]
@@ -183,7 +186,10 @@ def run(args: argparse.Namespace) -> int:
             "wall time": f"{result.wall_s:.1f} s on {result.workers} worker(s)",
             "orders": "; ".join(f"S{i + 1}: {'-'.join(o)}" for i, o in enumerate(result.orders)),
         }
+        from sim.calibrate import fit_rows
+
         report = write_report(result.rows, [c.value for c in conditions], out, setup=setup,
-                              calibration=calibration_text(population))  # fmt: skip
+                              calibration=calibration_text(population), held_out=("CBF",),
+                              calibration_fit=fit_rows(result.rows))  # fmt: skip
         print(f"study: report {report}")
     return 0

@@ -19,7 +19,10 @@ from sim.study import StudyConfig, run_trial, trial_specs
 
 
 def test_live_trial_follows_the_in_process_path() -> None:
-    spec = trial_specs(StudyConfig(subjects=2, trials=1, conditions=(Condition.CBF,), keep_trajectories=True))[0]
+    # the in-process trial at the service's own 1 kHz (the study's default is the calibrated 25 Hz)
+    config = StudyConfig(subjects=2, trials=1, conditions=(Condition.CBF,), keep_trajectories=True, servo_hz=1000.0,
+                         min_physics_hz=100.0)  # fmt: skip
+    spec = trial_specs(config)[0]
     in_process = run_trial(spec)
     live = run_live_trial(spec, timeout_s=150.0)
     assert in_process.trajectory is not None

@@ -76,7 +76,8 @@ def test_trials_are_reproducible_and_force_moves_the_stylus() -> None:
 
 
 def test_one_kilohertz_path_runs() -> None:
-    cfg = StudyConfig(subjects=1, trials=1, conditions=(Condition.PRF,), max_trial_s=3.0)
+    cfg = StudyConfig(subjects=1, trials=1, conditions=(Condition.PRF,), max_trial_s=3.0, servo_hz=1000.0,
+                      min_physics_hz=100.0)  # fmt: skip
     row = run_trial(trial_specs(cfg)[0]).row
     assert row["servo_hz"] == 1000.0 and row["physics_hz"] == 1000.0
     assert row["outcome"] == "timeout" and row["t_trial"] == pytest.approx(3.0, abs=0.01)

@@ -66,7 +66,10 @@ def test_scene_ray_and_nearest(hallway_route: tuple[Route, Scene]) -> None:
 
 def test_pilot_is_an_operator_and_its_hand_moves_the_stylus(hallway_route: tuple[Route, Scene]) -> None:
     route, scene = hallway_route
-    params = PilotParams(start_delay_s=0.0, lapse_rate_per_min=0.0, motor_noise=0.0)
+    # a hand that is a plain spring (no co-contraction): the force moves the stylus F / k_h
+    params = PilotParams(
+        start_delay_s=0.0, lapse_rate_per_min=0.0, motor_noise=0.0, cocontraction_gain=0.0, correction_gain=0.0
+    )
     m = load_map("paper_hallway")
     obs = Observation(m.start.position, np.zeros(2), 0.0, 0)
     pilot = Pilot(params, route, scene, lambda: obs, np.random.default_rng(1))

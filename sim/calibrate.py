@@ -1,0 +1,235 @@
+"""Calibrate the simulated pilot on the paper's numbers, with condition CBF held out.
+
+``python -m sim.calibrate`` runs two stages on the default
+study (12 subjects x 8 trials, seed 0, the paper's map, servo 25 Hz / physics 50 Hz) and
+prints every grid point, the point chosen and whether it is the one published in
+:mod:`sim.pilot` (exit 0) or not (exit 1):
+
+1. **Base pilot, on condition N** (no force: nothing of the force response acts). The
+   medians of ``v_pref`` and ``pos_noise_m`` on a grid; loss |failures - 23| (the paper's
+   23 of 96).
+2. **Response to force, on condition PRF**, with the base pilot of stage 1 and its N
+   trials as the reference. ``distraction_gain``, ``distraction_tau_s`` and ``trust_loss_per_s`` on a grid; loss
+   |failures - 25| / 5 (the paper's 25 of 96, in Poisson standard deviations) plus 1 for
+   each of the paper's PRF-vs-N metric results the run misses: D_total PRF > N (Tukey p <
+   0.05) and V_avg, T_trial, T_collision PRF vs N n.s.
+
+CBF is never run here: every CBF result of the study is a prediction. Ties go to the
+first grid point in the order printed. ``--quick`` evaluates only the published point and
+its neighbours along each axis (what the tests run); the published point must still win.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from typing import Any
+
+from companion.feedback import Condition
+from sim.pilot import ForceResponse, Population
+from sim.stats import analyse
+from sim.study import LocalExecutor, StudyConfig, TrialExecutor, run_study
+
+__all__ = [
+    "BASE_GRID",
+    "FORCE_GRID",
+    "GridPoint",
+    "base_loss",
+    "calibrate_base",
+    "calibrate_force",
+    "fit_rows",
+    "force_loss",
+    "main",
+    "published_base",
+    "published_force",
+]
+
+#: The paper's targets (Sec. V).
+PAPER_N_FAILURES = 23
+PAPER_PRF_FAILURES = 25
+
+BASE_GRID: dict[str, tuple[float, ...]] = {
+    "v_pref": (1.30, 1.35, 1.40),
+    "pos_noise_m": (0.070, 0.072, 0.075),
+}
+FORCE_GRID: dict[str, tuple[float, ...]] = {
+    "distraction_gain": (1.0, 1.5, 2.0),
+    "distraction_tau_s": (0.5, 1.0),
+    "trust_loss_per_s": (1.0, 2.0, 4.0),
+}
+
+
+@dataclass(frozen=True)
+class GridPoint:
+    """One evaluated point: the values tried, the loss, and what the run showed."""
+
+    values: dict[str, float]
+    loss: float
+    summary: str
+
+
+def published_base() -> dict[str, float]:
+    """The base medians published in :class:`sim.pilot.Population`."""
+    pop = Population()
+    return {"v_pref": pop.v_pref[0], "pos_noise_m": pop.pos_noise_m[0]}
+
+
+def published_force() -> dict[str, float]:
+    """The force-response values published in :class:`sim.pilot.ForceResponse`."""
+    fr = ForceResponse()
+    return {name: float(getattr(fr, name)) for name in FORCE_GRID}
+
+
+def base_population(values: dict[str, float], population: Population | None = None) -> Population:
+    pop = population or Population()
+    return pop.with_updates(
+        v_pref=(values["v_pref"], pop.v_pref[1]), pos_noise_m=(values["pos_noise_m"], pop.pos_noise_m[1])
+    )
+
+
+def base_loss(failures: int) -> float:
+    """Stage 1: distance (trials) from the paper's N failures."""
+    return float(abs(failures - PAPER_N_FAILURES))
+
+
+def force_loss(rows: Sequence[dict[str, Any]]) -> tuple[float, str]:
+    """Stage 2 on the trials of N and PRF: the loss and a one-line summary."""
+    analysis = analyse(rows, ["N", "PRF"])
+    fails = analysis.poisson.failures["PRF"]
+    loss = abs(fails - PAPER_PRF_FAILURES) / math.sqrt(PAPER_PRF_FAILURES)
+    parts = [f"PRF failures {fails}"]
+    for metric, want_greater in (("d_total", True), ("v_avg", False), ("t_trial", False), ("t_collision", False)):
+        res = analysis.anovas.get(metric)
+        if res is None:
+            loss += 1.0
+            parts.append(f"{metric} n/a")
+            continue
+        diff = res.means["PRF"] - res.means["N"]
+        significant = res.significant
+        hit = (significant and diff > 0) if want_greater else not significant
+        loss += 0.0 if hit else 1.0
+        parts.append(f"{metric} {diff:+.3g} (p {res.p:.2g}){'' if hit else ' miss'}")
+    return loss, "; ".join(parts)
+
+
+def fit_rows(rows: Sequence[dict[str, Any]]) -> list[tuple[str, str, str, str]]:
+    """The calibration fit for a study's report: (parameters, the condition that informed
+    them, the paper's target, this run), with the values published in :mod:`sim.pilot`."""
+    conds = {r["condition"] for r in rows}
+    out: list[tuple[str, str, str, str]] = []
+    base = ", ".join(f"{k} {v:g}" for k, v in published_base().items())
+    force = ", ".join(f"{k} {v:g}" for k, v in published_force().items())
+    n_fail = sum(bool(r["failed"]) for r in rows if r["condition"] == "N")
+    n_trials = sum(r["condition"] == "N" for r in rows)
+    n_text = f"{n_fail} of {n_trials}" if "N" in conds else "N not run"
+    out.append((f"base pilot medians: {base}", "N", f"{PAPER_N_FAILURES} failures of 96", n_text))
+    if {"N", "PRF"} <= conds:
+        _, summary = force_loss([r for r in rows if r["condition"] in ("N", "PRF")])
+        this = summary
+    else:
+        this = "N and PRF not both run"
+    out.append((f"force response: {force}", "PRF (against N)",
+                f"{PAPER_PRF_FAILURES} failures of 96; D_total PRF > N; V_avg, T_trial, T_collision PRF vs N n.s.",
+                this))  # fmt: skip
+    return out
+
+
+def _grid(grid: dict[str, tuple[float, ...]], published: dict[str, float], quick: bool) -> list[dict[str, float]]:
+    names = list(grid)
+    if quick:  # the published point, then one step either way along each axis
+        points = [dict(published)]
+        for name in names:
+            axis = list(grid[name])
+            i = axis.index(published[name])
+            for j in (i - 1, i + 1):
+                if 0 <= j < len(axis):
+                    points.append({**published, name: axis[j]})
+        return points
+    points = [{}]
+    for name in names:
+        points = [{**p, name: v} for p in points for v in grid[name]]
+    return points
+
+
+def _config(population: Population, conditions: tuple[Condition, ...], seed: int) -> StudyConfig:
+    return StudyConfig(conditions=conditions, population=population, seed=seed)
+
+
+def calibrate_base(
+    executor: TrialExecutor, *, quick: bool = False, seed: int = 0, report: Callable[[str], None] = print
+) -> tuple[dict[str, float], list[GridPoint]]:
+    """Stage 1 (condition N): the chosen medians and every grid point."""
+    points: list[GridPoint] = []
+    for values in _grid(BASE_GRID, published_base(), quick):
+        result = run_study(_config(base_population(values), (Condition.N,), seed), executor, progress=False)
+        fails = result.failures()["N"]
+        ok = [r for r in result.rows if r["outcome"] == "success"]
+        t_trial = sum(r["t_trial"] for r in ok) / max(len(ok), 1)
+        gp = GridPoint(values, base_loss(fails), f"N failures {fails}, mean T_trial of successes {t_trial:.1f} s")
+        points.append(gp)
+        report(f"  base {values}: loss {gp.loss:.3g}; {gp.summary}")
+    best = min(points, key=lambda g: g.loss)  # min keeps the first of equals
+    return best.values, points
+
+
+def calibrate_force(
+    executor: TrialExecutor,
+    base: dict[str, float],
+    *,
+    quick: bool = False,
+    seed: int = 0,
+    report: Callable[[str], None] = print,
+) -> tuple[dict[str, float], list[GridPoint]]:
+    """Stage 2 (condition PRF, against N with the same subjects): chosen values and grid."""
+    population = base_population(base)
+    n_rows = run_study(_config(population, (Condition.N,), seed), executor, progress=False).rows
+    points: list[GridPoint] = []
+    for values in _grid(FORCE_GRID, published_force(), quick):
+        pop = replace(population, force_response=population.force_response.with_updates(**values))
+        prf_rows = run_study(_config(pop, (Condition.PRF,), seed), executor, progress=False).rows
+        loss, summary = force_loss([*n_rows, *prf_rows])
+        gp = GridPoint(values, loss, summary)
+        points.append(gp)
+        report(f"  force {values}: loss {loss:.3g}; {summary}")
+    best = min(points, key=lambda g: g.loss)
+    return best.values, points
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m sim.calibrate", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    ap.add_argument("--stage", choices=("base", "force", "both"), default="both")
+    ap.add_argument("--quick", action="store_true", help="only the published point and its grid neighbours")
+    ap.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
+    ap.add_argument("--seed", type=int, default=0, help="the study's seed (0: the default study)")
+    args = ap.parse_args(argv)
+    executor = LocalExecutor(args.workers)
+    t0 = time.perf_counter()
+    reproduced = True
+    try:
+        base = published_base()
+        if args.stage in ("base", "both"):
+            print("stage 1, base pilot, on condition N (target: 23 failures of 96)")
+            base, _ = calibrate_base(executor, quick=args.quick, seed=args.seed)
+            same = base == published_base()
+            reproduced &= same
+            print(f"  chosen {base}; published {published_base()}: {'reproduced' if same else 'DIFFERENT'}")
+        if args.stage in ("force", "both"):
+            print("stage 2, response to force, on condition PRF (target: 25 failures of 96, PRF vs N as the paper)")
+            force, _ = calibrate_force(executor, base, quick=args.quick, seed=args.seed)
+            same = force == published_force()
+            reproduced &= same
+            print(f"  chosen {force}; published {published_force()}: {'reproduced' if same else 'DIFFERENT'}")
+    finally:
+        executor.close()
+    print(f"calibration {'reproduced the published parameters' if reproduced else 'differs'} "
+          f"in {time.perf_counter() - t0:.0f} s; CBF was not run")  # fmt: skip
+    return 0 if reproduced else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,121 @@
+"""The findings judge (sim/findings.py) on hand-built analyses, and the calibration
+script (sim/calibrate.py) reproducing the parameters published in sim/pilot.py."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import pytest
+
+from sim.calibrate import (
+    FORCE_GRID,
+    calibrate_base,
+    calibrate_force,
+    force_loss,
+    published_base,
+    published_force,
+)
+from sim.findings import judge_findings
+from sim.stats import Analysis, AnovaResult, PoissonResult, RateRatio, TukeyPair
+from sim.study import LocalExecutor
+
+CONDS = ("N", "PRF", "CBF")
+
+
+def anova(metric: str, p: float, means: dict[str, float], tukey: tuple[TukeyPair, ...] = ()) -> AnovaResult:
+    return AnovaResult(metric, 5.0 if p < 0.05 else 1.0, 2, 22, p, means, dict.fromkeys(means, 0.1), 12, 1.0, tukey)
+
+
+def the_paper() -> Analysis:
+    """The paper's Sec. V as an analysis."""
+    poisson = PoissonResult(
+        (RateRatio("PRF", "N", 1.07, 0.41, 3.38, 0.77), RateRatio("CBF", "N", 0.18, 0.067, 0.54, 0.0005),
+         RateRatio("CBF", "PRF", 0.16, 0.056, 0.46, 0.0009)),
+        {"N": 23, "PRF": 25, "CBF": 3}, 12,
+    )  # fmt: skip
+    d_total = anova("d_total", 0.0013, {"N": 36.0, "PRF": 39.0, "CBF": 36.5},
+                    (TukeyPair("PRF", "N", 3.0, 5.0, 0.002), TukeyPair("CBF", "N", 0.5, 0.8, 0.8),
+                     TukeyPair("CBF", "PRF", -2.5, 4.5, 0.01)))  # fmt: skip
+    t_trial = anova("t_trial", 0.0067, {"N": 33.0, "PRF": 34.0, "CBF": 31.0},
+                    (TukeyPair("PRF", "N", 1.0, 1.0, 0.4), TukeyPair("CBF", "N", -2.0, 2.0, 0.1),
+                     TukeyPair("CBF", "PRF", -3.0, 4.0, 0.005)))  # fmt: skip
+    anovas = {
+        "d_total": d_total,
+        "t_trial": t_trial,
+        "v_avg": anova("v_avg", 0.16, {"N": 1.1, "PRF": 1.1, "CBF": 1.1}),
+        "t_collision": anova("t_collision", 0.28, {"N": 0.1, "PRF": 0.1, "CBF": 0.05}),
+    }
+    return Analysis(poisson, anovas, CONDS)
+
+
+def test_the_papers_own_numbers_reproduce_every_finding_and_cbf_is_held_out() -> None:
+    findings = judge_findings(the_paper())
+    assert [f.reproduced for f in findings] == [True] * 7
+    assert [f.key for f in findings if not f.held_out] == ["prf_vs_n"]  # the only one without CBF
+    assert findings[1].this_run == "0.18 (0.067-0.54), p = 0.0005"
+
+
+def test_each_finding_fails_on_its_own_miss() -> None:
+    paper = the_paper()
+    # PRF significantly better than N: the PRF/N finding fails, and only it
+    poisson = replace(paper.poisson, ratios=(RateRatio("PRF", "N", 0.4, 0.2, 0.8, 0.01), *paper.poisson.ratios[1:]))
+    assert [f.key for f in judge_findings(replace(paper, poisson=poisson)) if not f.reproduced] == ["prf_vs_n"]
+    # CBF/PRF only given the other way round (PRF/CBF): inverted, and n.s. fails it
+    inverted = (paper.poisson.ratios[0], paper.poisson.ratios[1], RateRatio("PRF", "CBF", 1.5, 0.7, 3.2, 0.3))
+    missed = judge_findings(replace(paper, poisson=replace(paper.poisson, ratios=inverted)))
+    assert [f.key for f in missed if not f.reproduced] == ["cbf_vs_prf"]
+    assert missed[2].this_run.startswith("0.67 (0.31-1.4)")
+    # D_total's ANOVA n.s.: the pattern of pairs does not count
+    anovas = {**paper.anovas, "d_total": replace(paper.anovas["d_total"], p=0.2)}
+    assert [f.key for f in judge_findings(replace(paper, anovas=anovas)) if not f.reproduced] == ["d_total"]
+    # V_avg significant: the last finding fails
+    anovas = {**paper.anovas, "v_avg": replace(paper.anovas["v_avg"], p=0.01)}
+    assert [f.key for f in judge_findings(replace(paper, anovas=anovas)) if not f.reproduced] == ["v_avg_t_collision"]
+    # CBF failing as often as N: the count and the CBF/N ratio
+    poisson = replace(paper.poisson, failures={"N": 23, "PRF": 25, "CBF": 23},
+                      ratios=(paper.poisson.ratios[0], RateRatio("CBF", "N", 1.0, 0.5, 2.0, 0.99),
+                              paper.poisson.ratios[2]))  # fmt: skip
+    assert [f.key for f in judge_findings(replace(paper, poisson=poisson)) if not f.reproduced] == [
+        "failures", "cbf_vs_n"]  # fmt: skip
+    with pytest.raises(ValueError, match="missing"):
+        judge_findings(replace(paper, conditions=("N", "CBF")))
+
+
+def test_the_calibration_script_reproduces_the_published_parameters() -> None:
+    """Stage 1 on N and stage 2 on PRF, each on the published point and its grid
+    neighbours (``--quick``; the full grid's winner is in this set): the published values
+    must win again. CBF is never run."""
+    ex = LocalExecutor(2)
+    lines: list[str] = []
+    try:
+        base, base_points = calibrate_base(ex, quick=True, report=lines.append)
+        force, force_points = calibrate_force(ex, base, quick=True, report=lines.append)
+    finally:
+        ex.close()
+    print("\n".join(lines))
+    assert base == published_base()
+    assert force == published_force()
+    assert len(base_points) == 5 and len(force_points) == 1 + sum(
+        (FORCE_GRID[k].index(v) > 0) + (FORCE_GRID[k].index(v) < len(FORCE_GRID[k]) - 1)
+        for k, v in published_force().items()
+    )
+    # the published point's own numbers: near the paper's 23 (N) and 25 (PRF) failures
+    assert base_points[0].values == published_base() and base_points[0].loss <= 2.0
+    assert force_points[0].summary.startswith("PRF failures ")
+    assert int(force_points[0].summary.split(";")[0].split()[-1]) in range(20, 31)
+
+
+def test_force_loss_counts_each_missed_metric() -> None:
+    rows = []
+    for s in range(4):
+        for cond, d in (("N", 30.0), ("PRF", 33.0)):
+            for k in range(3):
+                failed = cond == "PRF" and k == 0 and s < 2
+                rows.append({"subject": s, "condition": cond, "block": 0, "trial": k, "failed": failed,
+                             "outcome": "crash" if failed else "success", "d_total": d + 0.1 * k + 0.05 * s,
+                             "t_trial": 30.0 + 0.1 * k, "v_avg": 1.0 + 0.01 * k, "t_collision": 0.01 * (k + s),
+                             "targets_reached": 5})  # fmt: skip
+    loss, summary = force_loss(rows)
+    assert summary.startswith("PRF failures 2;")
+    assert "d_total +3" in summary and "miss" not in summary.split(";")[1]
+    assert loss == pytest.approx(abs(2 - 25) / 5.0)
