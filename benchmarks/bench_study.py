@@ -141,6 +141,7 @@ def main() -> int:
     ap.add_argument("--skip-rates", action="store_true", help="no full study at 1 kHz")
     ap.add_argument("--skip-ray", action="store_true", help="no 5x study on Ray")
     ap.add_argument("--ray-scale", type=int, default=5, help="the Ray comparison's study size, x the default (5)")
+    ap.add_argument("--ray-repeats", type=int, default=2, help="interleaved local / Ray pairs (2)")
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
     args = ap.parse_args()
     cfg = StudyConfig()  # the default: the calibrated rates
@@ -170,27 +171,37 @@ def main() -> int:
         res["rate_comparison"] = cmp
         _print_side_by_side(par, ref, cmp)
     if not args.skip_ray:
-        try:
-            from sim.study import RayExecutor
-        except ImportError:  # pragma: no cover
-            RayExecutor = None  # type: ignore[assignment,misc]
+        from sim.study import RayExecutor
+
         big = StudyConfig(subjects=cfg.subjects * args.ray_scale)
-        local, _ = _run_local(big, args.workers)
-        ray_ex = RayExecutor(workers=args.workers) if RayExecutor is not None else None
-        if ray_ex is None:
+        try:
+            import ray  # noqa: F401
+        except ImportError:
             print("ray is not installed: pip install -e '.[ray]'")
         else:
-            try:
-                remote = run_study(big, ray_ex, progress=False)
-            finally:
-                ray_ex.close()
-            res["ray"] = {"trials": len(big_rows := remote.rows), "local_wall_s": local.wall_s,
-                          "ray_wall_s": remote.wall_s, "speedup_ray_over_local": local.wall_s / remote.wall_s,
-                          "identical": remote.rows == local.rows}  # fmt: skip
-            print(f"{args.ray_scale}x study ({len(big_rows)} trials): local {args.workers} workers "
-                  f"{local.wall_s:.1f} s, "
-                  f"Ray {remote.workers} CPUs {remote.wall_s:.1f} s: Ray's speed-up over local "
-                  f"{local.wall_s / remote.wall_s:.2f}x; identical tables: {remote.rows == local.rows}")  # fmt: skip
+            # interleaved, local then Ray, ``--ray-repeats`` times: this machine is shared
+            # and its speed drifts (steal) over minutes
+            local_s: list[float] = []
+            ray_s: list[float] = []
+            identical = True
+            for _ in range(args.ray_repeats):
+                local, _ = _run_local(big, args.workers)
+                ray_ex = RayExecutor(workers=args.workers)
+                try:
+                    remote = run_study(big, ray_ex, progress=False)
+                finally:
+                    ray_ex.close()
+                local_s.append(local.wall_s)
+                ray_s.append(remote.wall_s)
+                identical &= remote.rows == local.rows
+                print(f"{args.ray_scale}x study ({len(remote.rows)} trials): local {args.workers} workers "
+                      f"{local.wall_s:.1f} s, Ray {remote.workers} CPUs {remote.wall_s:.1f} s: Ray's speed-up over "
+                      f"local {local.wall_s / remote.wall_s:.2f}x; identical tables: {remote.rows == local.rows}")
+            ratios = [a / b for a, b in zip(local_s, ray_s, strict=True)]
+            res["ray"] = {"trials": len(big.conditions) * big.subjects * big.trials, "local_wall_s": local_s,
+                          "ray_wall_s": ray_s, "speedup_ray_over_local": ratios, "identical": identical}  # fmt: skip
+            print(f"Ray over local, {args.ray_repeats} interleaved pairs: "
+                  + ", ".join(f"{a / b:.2f}x" for a, b in zip(local_s, ray_s, strict=True)))
     res["total_s"] = time.perf_counter() - t0
     if args.json is not None:
         args.json.write_text(json.dumps(res, indent=2, default=str))
