@@ -58,6 +58,10 @@ def test_cli_small_study_writes_table_and_report(tmp_path: Path) -> None:
             assert float(r["max_force_n"]) == 0.0
     report = (out / "report.md").read_text()
     assert "Fig. 3" in report and "F(2,22)" in report and "| CBF / N |" in report
+    # the seven findings, CBF's marked as predictions, and the calibration fit apart from them
+    assert "## The paper's findings" in report and report.count("held out (prediction)") == 6
+    assert report.count("| calibration conditions |") == 1 and "## Calibration fit" in report
+    assert "| base pilot medians: v_pref 1.35, pos_noise_m 0.072 | N |" in report
     for fig in ("fig3_failures.png", "fig4_metrics.png"):
         data = (out / fig).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
