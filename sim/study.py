@@ -19,9 +19,10 @@ Below 100 Hz (``min_physics_hz``) the physics (stylus, hand, vehicle) is sub-ste
 the force and setpoint held between servo ticks: the hand-stylus mass-spring-damper is
 unstable under semi-implicit Euler at 25 Hz. The pilot decides at its own fixed 25 Hz
 and draws its noise on that clock, so a trial's random stream is the same at every servo
-rate and rates can be compared trial by trial (``benchmarks/bench_study.py``: at 25 Hz
-servo / 50 Hz physics, the outcomes and failure counts of a 24-trial subset matched
-1 kHz, D_total and T_trial were 1.5 % shorter, i.e. 0.2-0.3 between-trial s.d.).
+rate and rates can be compared trial by trial (``benchmarks/bench_study.py``, the full
+study: 257 of 288 trials ended the same way at 25 Hz / 50 Hz as at 1 kHz, and the
+failure-rate ratios agreed within their CIs, but D_total and T_trial were 1-3 % shorter
+at 25 Hz, CIs excluding 0, enough to change the V_avg test's verdict).
 
 Trials run in parallel through a pluggable :class:`TrialExecutor`: local processes by
 default (:class:`LocalExecutor`), :class:`SerialExecutor`, or :class:`RayExecutor`
