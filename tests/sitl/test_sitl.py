@@ -303,3 +303,50 @@ def test_restart_in_flight_resumes_without_takeoff(autopilot: str, run_dir) -> N
     assert any("already airborne" in text for text in texts)
     assert not any("took off" in text for text in texts)
     assert flight.report.refusals == []
+
+
+@pytest.mark.parametrize("autopilot", AUTOPILOTS)
+def test_the_demo_operator_re_engages_after_the_event_loop_stalls(autopilot: str, run_dir) -> None:  # type: ignore[no-untyped-def]
+    """CI's stop-18 failure mode on a real autopilot: the event loop blocked 0.5 s while
+    flying. The watchdog stops the setpoints, the service holds; the simulated operator
+    re-engages after 3 s and the demo still reaches every target without contact."""
+    from companion.service.app import Service
+    from companion.service.config import PlacementConfig, ServiceConfig
+    from companion.service.demo import run_demo
+    from sim.sitl import TruthSource, VisionBridge
+
+    sitl = start(autopilot, run_dir, truth=False)
+    services: list[Service] = []
+    try:
+        cfg = ServiceConfig(placement=PlacementConfig(state_file=str(run_dir / "placement.json")))
+        if autopilot == "px4":
+            demo = run_demo(cfg, vehicle_url="udpin://127.0.0.1:14540", timeout_s=300.0, on_service=services.append,
+                            truth=TruthSource("px4-sih", sitl.truth_url), vision=VisionBridge())  # fmt: skip
+        else:
+            demo = run_demo(cfg, vehicle_url="udpin://127.0.0.1:14740", timeout_s=300.0, on_service=services.append,
+                            truth=TruthSource("ardupilot-sitl", sitl.truth_url))  # fmt: skip
+
+        async def main():  # type: ignore[no-untyped-def]
+            task = asyncio.create_task(demo)
+            for _ in range(2400):  # bounded: 120 s to take off and fly
+                if services and services[0].flying:
+                    break
+                await asyncio.sleep(0.05)
+            assert services and services[0].flying, "the demo never started flying"
+            await asyncio.sleep(2.0)
+            stalled_at = time.monotonic()
+            time.sleep(0.5)  # block the event loop, as a starved host does
+            result = await task
+            return result, stalled_at
+
+        result, stalled_at = asyncio.run(main())
+    finally:
+        sitl.stop()
+    print(result.summary())
+    for t, level, text in result.report.events:
+        print(f"  {t:8.2f} {level:7s} {text}")
+    print(f"the loop was blocked at {stalled_at:.2f} (monotonic s)")
+    assert result.report.hand_control_ends[:1] == ["event loop stalled"]
+    assert result.reengagements[:1] == ["event loop stalled"]
+    assert len(result.targets_reached) == result.targets_total == 5
+    assert result.min_clearance_truth >= 0.0
