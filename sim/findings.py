@@ -28,6 +28,14 @@ FINDINGS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
 )
 
 
+#: metric -> (pairs (a, b, sign) that must differ significantly with sign(a - b), pairs that
+#: must not differ): the paper's Tukey pattern
+_PATTERNS: dict[str, tuple[tuple[tuple[str, str, int], ...], tuple[tuple[str, str], ...]]] = {
+    "d_total": ((("PRF", "N", 1), ("PRF", "CBF", 1)), (("N", "CBF"),)),
+    "t_trial": ((("CBF", "PRF", -1),), (("N", "PRF"), ("N", "CBF"))),
+}
+
+
 @dataclass(frozen=True)
 class Finding:
     """One finding: the paper's statement, what this run shows, whether it reproduces (in
@@ -93,22 +101,14 @@ def judge_findings(analysis: Analysis, held_out: Sequence[str] = ("CBF",)) -> li
             text = _ratio_text(rr)
             if rr is not None:
                 ok = rr.p >= 0.05 if key == "prf_vs_n" else (rr.ratio < 1.0 and rr.p < 0.05)
-        elif key == "d_total":
-            res = analysis.anovas.get("d_total")
+        elif key in _PATTERNS:
+            res = analysis.anovas.get(key)
             text = _anova_text(res)
             if res is not None:
-                d_pn, s_pn = _pair(res, "PRF", "N")
-                d_pc, s_pc = _pair(res, "PRF", "CBF")
-                _, s_nc = _pair(res, "N", "CBF")
-                ok = res.significant and d_pn > 0 and s_pn and d_pc > 0 and s_pc and not s_nc
-        elif key == "t_trial":
-            res = analysis.anovas.get("t_trial")
-            text = _anova_text(res)
-            if res is not None:
-                d_cp, s_cp = _pair(res, "CBF", "PRF")
-                _, s_np = _pair(res, "N", "PRF")
-                _, s_nc = _pair(res, "N", "CBF")
-                ok = res.significant and d_cp < 0 and s_cp and not s_np and not s_nc
+                differ, same = _PATTERNS[key]
+                pairs = [(_pair(res, a, b), sign) for a, b, sign in differ]
+                ok = (res.significant and all(sig and sign * diff > 0 for (diff, sig), sign in pairs)
+                      and not any(_pair(res, a, b)[1] for a, b in same))  # fmt: skip
         elif key == "v_avg_t_collision":
             v, c = analysis.anovas.get("v_avg"), analysis.anovas.get("t_collision")
             text = f"V_avg {_anova_text(v)}; T_collision {_anova_text(c)}"

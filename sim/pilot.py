@@ -191,6 +191,15 @@ __all__ = [
 
 
 # ----------------------------------------------------------------------------- params
+def _with_updates(obj: Any, values: dict[str, Any]) -> Any:
+    """``dataclasses.replace`` that names an unknown field instead of a TypeError."""
+    names = {f.name for f in fields(obj)}
+    for key in values:
+        if key not in names:
+            raise ValueError(f"{type(obj).__name__} has no field {key!r}")
+    return replace(obj, **values)
+
+
 @dataclass(frozen=True)
 class ForceResponse:
     """How the pilot's hand responds to the device's force (units in the names): the same
@@ -226,11 +235,8 @@ class ForceResponse:
                 raise ValueError(f"ForceResponse.{name}: must be > 0")
 
     def with_updates(self, **values: float) -> ForceResponse:
-        names = {f.name for f in fields(self)}
-        for key in values:
-            if key not in names:
-                raise ValueError(f"ForceResponse has no field {key!r}")
-        return replace(self, **values)
+        """A copy with some values replaced (unknown names are errors)."""
+        return _with_updates(self, values)
 
 
 _FR = ForceResponse()
@@ -305,11 +311,7 @@ class Population:
 
     def with_updates(self, **values: Any) -> Population:
         """A copy with some distributions replaced (e.g. ``v_pref=(1.6, 0.15)``)."""
-        names = {f.name for f in fields(self)}
-        for key in values:
-            if key not in names:
-                raise ValueError(f"Population has no field {key!r}")
-        return replace(self, **values)
+        return _with_updates(self, values)
 
     def draw(self, rng: np.random.Generator) -> PilotParams:
         """One subject."""

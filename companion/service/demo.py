@@ -281,9 +281,10 @@ async def run_demo(
     async def watch() -> None:
         nonlocal announced, held_since, flown
         while time.monotonic() - started < timeout_s:
+            reached, done = progress()
             phase = service.phase.value
             flown = flown or phase == "offboard"
-            if flown and phase == "hold" and reengage_after_s is not None and not progress()[1]:
+            if flown and phase == "hold" and reengage_after_s is not None and not done:
                 if not math.isfinite(held_since):
                     held_since = time.monotonic()
                 elif time.monotonic() - held_since >= reengage_after_s:
@@ -298,7 +299,6 @@ async def run_demo(
             placed = service.vehicle_in_map()
             if placed is not None and service.phase.value in ("offboard", "priming", "hold"):
                 estimate.append((time.monotonic(), float(placed[0][0]), float(placed[0][1])))
-            reached, done = progress()
             final_progress[0] = reached
             while announced < len(reached):
                 print(f"  target {reached[announced] + 1} reached at {time.monotonic() - started:5.1f} s", flush=True)
