@@ -349,7 +349,10 @@ class Service:
             controller = self.controller
             if not self._controller_injected:
                 controller.response = self.response  # the identified loop of this autopilot
-            controller.warm_up()  # JIT compile before the 1 kHz thread needs it
+            # JIT compile before the 1 kHz thread needs it: seconds on a fresh install, so off
+            # the event loop (its heartbeat arms the hang_exit_s dump: a fresh clone's demo
+            # died here when the compile took over 5 s on a busy machine)
+            await asyncio.to_thread(controller.warm_up)
             thread = self._start_servo(controller)
             self.watchdog = LoopWatchdog(self.link, self.link_status, self.config.safety.loop_stall_s, self._on_trip)
             self.watchdog.start()
