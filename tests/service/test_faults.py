@@ -132,9 +132,13 @@ def test_stalled_servo_loop_brakes_the_vehicle_within_250_ms(hallway, tmp_path, 
     t = flight.column("t")
     after = (t >= marks["hang"] + delay + 0.25) & (t <= marks["hang"] + delay + 0.9)
     sp_north = flight.column("sp_v_north")[after]
+    v_north = flight.column("v_north")[after]
     # 0.25 s after the loop hung, every setpoint the emulator received brakes (v_sp = -v):
-    # none goes on north at the operator's 1 m/s, none faster than the recovery speed
-    assert np.all(sp_north <= 0.05), sp_north[:50]
+    # none goes on north at the operator's 1 m/s, none faster than the recovery speed. Once
+    # the vehicle overshoots south (the velocity loop's lag), -v points north, but only as
+    # fast as the vehicle goes south: CI saw 0.052 m/s against a -0.05 m/s overshoot
+    assert np.all(sp_north <= np.maximum(0.05, -v_north.min() + 0.05)), sp_north[:50]
+    assert sp_north.max() < 0.2, sp_north  # the operator asked 1 m/s north
     assert np.all(setpoint_speed(flight, marks["hang"] + 0.25)[: int(0.65 / SETPOINT_DT)] <= 0.5 + 1e-6)
     speed = np.hypot(flight.column("v_north"), flight.column("v_east"))
     assert speed[(t >= marks["hang"] + 0.9) & (t <= marks["hang"] + 1.0)].max() < 0.5  # from 1 m/s
