@@ -27,6 +27,18 @@ Three kinds, each b(x) >= 0 on the safe side, x the vehicle centre (m, map NED f
   as b = T_c (1 + ln(T/T_c)) - 1, which is finite, increasing and C^1 at the seam.
   At q_i = 0 the term and its derivatives are exactly 0 (n_i > 2 because L, W > 0).
 
+- **box** (the same rectangle, ``CBFParams.rectangle_barrier = "distance"``, the default):
+  b = the signed distance from x to the box, less r_e, in metres: zero exactly on the
+  Minkowski sum of box and vehicle disk (its corners rounded by r_e). Gradient the unit
+  normal; Hessian 0 beside a side and (I - n n^T)/rho beyond a corner (rho: distance to
+  the corner). Why not the super-ellipse: its large exponents make b strongly convex along
+  the long axis, and the CBF row credits that curvature (b'' = g.u + v^T H v) as braking.
+  Far from the box b'' + 2p b' + p^2 b ~ T (n(n-1) (v/q)^2 - 2pn (v/q) + p^2) with T =
+  the sum of the terms, which is negative only for n(n-1) v/q between p(n - sqrt n) and
+  p(n + sqrt n): a fast approach passes. In the paper's hallway (central block, n = 19,
+  p = 2) a head-on 1.2 m/s approach to a short side is never braked, and an ideal double
+  integrator under u_safe goes 0.39 m into the grown box (tests/core/test_barriers.py).
+
 r_e is the vehicle radius plus the safety margin. The rows for the QP (Sec. III-B):
 
     b'' + 2p b' + p^2 b >= 0,   b' = g.v,   b'' = g.u + v^T H v
@@ -46,6 +58,7 @@ from numba import njit
 from companion.occupancy import grid_barrier
 
 __all__ = [
+    "KIND_BOX",
     "KIND_CIRCLE",
     "KIND_GRID",
     "KIND_RECTANGLE",
@@ -53,6 +66,7 @@ __all__ = [
     "LOG_T_CAP",
     "NO_FIELD",
     "assemble_rows",
+    "box_barrier",
     "circle_barrier",
     "evaluate_barrier",
     "fill_rows",
@@ -65,6 +79,7 @@ KIND_WALL = 0
 KIND_RECTANGLE = 1
 KIND_CIRCLE = 2
 KIND_GRID = 3  #: an occupancy grid's signed distance (:mod:`companion.occupancy`); data = origin n, e, resolution
+KIND_BOX = 4  #: a rectangle's signed distance (metres); data as for KIND_RECTANGLE
 
 #: The distance field of a map without an occupancy grid.
 NO_FIELD = np.zeros((0, 0))
@@ -166,6 +181,54 @@ def rectangle_barrier(
     return b, gx, gy, hxx, hxy, hyy
 
 
+@njit(cache=True, fastmath=False)
+def box_barrier(
+    x: float,
+    y: float,
+    cx: float,
+    cy: float,
+    cos_yaw: float,
+    sin_yaw: float,
+    half_length: float,
+    half_width: float,
+    r_e: float,
+) -> tuple[float, float, float, float, float, float]:
+    """Box as its signed distance less r_e: (b, g_x, g_y, H_xx, H_xy, H_yy), b in m."""
+    dx = x - cx
+    dy = y - cy
+    q1 = cos_yaw * dx + sin_yaw * dy
+    q2 = -sin_yaw * dx + cos_yaw * dy
+    s1 = 1.0 if q1 >= 0.0 else -1.0
+    s2 = 1.0 if q2 >= 0.0 else -1.0
+    d1 = abs(q1) - half_length
+    d2 = abs(q2) - half_width
+    h1 = 0.0
+    h2 = 0.0
+    h12 = 0.0
+    if d1 > 0.0 and d2 > 0.0:  # beyond a corner: distance to the corner point
+        rho = math.hypot(d1, d2)
+        n1 = s1 * d1 / rho
+        n2 = s2 * d2 / rho
+        b = rho - r_e
+        h1 = (1.0 - n1 * n1) / rho
+        h2 = (1.0 - n2 * n2) / rho
+        h12 = -n1 * n2 / rho
+    elif d1 >= d2:  # beside an end (or inside, nearer to it): the end's plane
+        b = d1 - r_e
+        n1, n2 = s1, 0.0
+    else:
+        b = d2 - r_e
+        n1, n2 = 0.0, s2
+    c = cos_yaw
+    s = sin_yaw
+    gx = c * n1 - s * n2
+    gy = s * n1 + c * n2
+    hxx = c * c * h1 - 2.0 * c * s * h12 + s * s * h2
+    hyy = s * s * h1 + 2.0 * c * s * h12 + c * c * h2
+    hxy = c * s * (h1 - h2) + (c * c - s * s) * h12
+    return b, gx, gy, hxx, hxy, hyy
+
+
 @njit(cache=True)
 def evaluate_barrier(
     kind: int, x: float, y: float, data: np.ndarray, r_e: float, field: np.ndarray
@@ -178,6 +241,8 @@ def evaluate_barrier(
         return circle_barrier(x, y, data[0], data[1], data[2], r_e)
     if kind == KIND_GRID:
         return grid_barrier(x, y, field, data[0], data[1], data[2], r_e)
+    if kind == KIND_BOX:
+        return box_barrier(x, y, data[0], data[1], data[2], data[3], data[4], data[5], r_e)
     return rectangle_barrier(x, y, data[0], data[1], data[2], data[3], data[4], data[5], r_e)
 
 
@@ -300,10 +365,17 @@ def assemble_rows(
 
 
 def rectangle_zero_set(
-    center: tuple[float, float], size: tuple[float, float], yaw: float, r_e: float, rays: int = 240
+    center: tuple[float, float],
+    size: tuple[float, float],
+    yaw: float,
+    r_e: float,
+    rays: int = 240,
+    form: str = "super_ellipse",
 ) -> np.ndarray:
-    """Points (rays + 1, 2) in the map frame on the super-ellipse's zero level set (b = 0),
+    """Points (rays + 1, 2) in the map frame on the zero level set (b = 0) of the rectangle's
+    barrier (``form``: "super_ellipse" or "distance", see ``CBFParams.rectangle_barrier``),
     found by bisection along rays from the box centre (for drawing; closed: last = first)."""
+    barrier = box_barrier if form == "distance" else rectangle_barrier
     c, s = math.cos(yaw), math.sin(yaw)
     hl, hw = size[0] / 2, size[1] / 2
     out = np.empty((rays + 1, 2))
@@ -312,7 +384,7 @@ def rectangle_zero_set(
         lo, hi = 0.0, 2.0 * math.hypot(hl + r_e, hw + r_e)
         for _ in range(40):
             mid = 0.5 * (lo + hi)
-            if rectangle_barrier(mid * dx, mid * dy, 0.0, 0.0, 1.0, 0.0, hl, hw, r_e)[0] < 0.0:
+            if barrier(mid * dx, mid * dy, 0.0, 0.0, 1.0, 0.0, hl, hw, r_e)[0] < 0.0:
                 lo = mid
             else:
                 hi = mid

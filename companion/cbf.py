@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.barriers import (
+    KIND_BOX,
     KIND_CIRCLE,
     KIND_GRID,
     KIND_RECTANGLE,
@@ -162,7 +163,10 @@ class BarrierSet:
     Ids: walls first, then rectangles, then circles, in map order; ``names[id]``.
     """
 
-    def __init__(self, m: Map, radius_m: float, *, sensor_capacity: int = 0) -> None:
+    def __init__(
+        self, m: Map, radius_m: float, *, sensor_capacity: int = 0, rectangle_barrier: str = "distance"
+    ) -> None:
+        """``rectangle_barrier``: "distance" (KIND_BOX) or "super_ellipse" (KIND_RECTANGLE)."""
         walls = m.all_walls()
         self.radius_m = float(radius_m)
         grid = m.grid
@@ -188,7 +192,7 @@ class BarrierSet:
             self.names.append(f"grid:{m.grid_source or 'occupancy'}")
         for j, r in enumerate(m.rectangles):
             i = n_w + j
-            self.kinds[i] = KIND_RECTANGLE
+            self.kinds[i] = KIND_BOX if rectangle_barrier == "distance" else KIND_RECTANGLE
             self.data[i] = (r.center[0], r.center[1], math.cos(r.yaw), math.sin(r.yaw), r.size[0] / 2, r.size[1] / 2)
             self.names.append(f"rectangle:{r.name or j}")
         for j, c in enumerate(m.circles):
@@ -207,11 +211,12 @@ class BarrierSet:
         exponent = np.ones(count - n_w)
         for k, i in enumerate(self.obstacle_ids.tolist()):
             centers[k] = self.data[i, :2]
-            if self.kinds[i] == KIND_RECTANGLE:
+            if self.kinds[i] in (KIND_RECTANGLE, KIND_BOX):
                 a1 = self.data[i, 4] + r_e
                 a2 = self.data[i, 5] + r_e
                 bound[k] = math.hypot(a1, a2)
-                exponent[k] = 2.0 * max(a1, a2) / r_e
+                # the super-ellipse's b grows like its exponent times the reach; a distance by 1
+                exponent[k] = 2.0 * max(a1, a2) / r_e if self.kinds[i] == KIND_RECTANGLE else 1.0
             else:
                 bound[k] = self.data[i, 2] + r_e
         #: True when every barrier is evaluated every step (small maps).
@@ -254,7 +259,9 @@ class CBFFilter:
         self.map = map
         self.params: CBFParams = cbf
         self.radius_m = float(radius if radius is not None else map.vehicle_radius_m)
-        self.barriers = BarrierSet(map, self.radius_m, sensor_capacity=sensor_capacity)
+        self.barriers = BarrierSet(
+            map, self.radius_m, sensor_capacity=sensor_capacity, rectangle_barrier=cbf.rectangle_barrier
+        )
         self._r_e = self.radius_m + cbf.margin_m
         self._extra_margin = 0.0
         self._settings = np.array((cbf.p, cbf.cull_accel, self._r_e))

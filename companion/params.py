@@ -18,7 +18,7 @@ from typing import Any
 
 from companion.errors import ConfigError
 
-__all__ = ["CBFParams", "CoreParams", "ForceParams", "TeleopParams"]
+__all__ = ["RECTANGLE_BARRIERS", "CBFParams", "CoreParams", "ForceParams", "TeleopParams"]
 
 
 def _check(cls_name: str, name: str, value: Any, *, positive: bool = True, allow_zero: bool = False) -> None:
@@ -27,6 +27,10 @@ def _check(cls_name: str, name: str, value: Any, *, positive: bool = True, allow
     if positive and (value < 0 or (value == 0 and not allow_zero)):
         bound = ">= 0" if allow_zero else "> 0"
         raise ConfigError(f"{cls_name}.{name}: must be {bound}, got {value!r}")
+
+
+#: The forms of a rectangle's barrier (``CBFParams.rectangle_barrier``).
+RECTANGLE_BARRIERS = ("distance", "super_ellipse")
 
 
 @dataclass(frozen=True)
@@ -45,6 +49,11 @@ class CBFParams:
       deciding that a barrier cannot bind; the filter raises it when u_ref or the solution
       is larger, so culling never changes the QP's answer (see :mod:`companion.cbf`).
     - ``slack_weight``: penalty on the shared slack of the infeasible fallback QP.
+    - ``rectangle_barrier``: "distance" (default: the signed distance to the box less
+      r_e, zero on the exact Minkowski sum, in metres like walls and pillars) or
+      "super_ellipse" (the paper's, Sec. IV). The super-ellipse's curvature lets a fast
+      approach along a long box's axis pass the CBF row unbraked; see
+      :mod:`companion.barriers`.
     - ``recovery_speed_mps`` (m/s): in ``filter``/``both`` mode, while the vehicle is inside
       a barrier (b < 0), the safe command is limited to this speed: the QP's way out of a
       deep violation asks for large accelerations (p^2 |b|), which v + tau u turns into a
@@ -58,8 +67,13 @@ class CBFParams:
     cull_accel: float = 10.0
     slack_weight: float = 1.0e6
     recovery_speed_mps: float = 0.5
+    rectangle_barrier: str = "distance"
 
     def __post_init__(self) -> None:
+        if self.rectangle_barrier not in RECTANGLE_BARRIERS:
+            raise ConfigError(
+                f"cbf.rectangle_barrier: {self.rectangle_barrier!r} is not one of {', '.join(RECTANGLE_BARRIERS)}"
+            )
         _check("cbf", "p", self.p)
         _check("cbf", "margin_m", self.margin_m, allow_zero=True)
         if self.accel_limit is not None:

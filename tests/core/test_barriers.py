@@ -7,7 +7,11 @@ import math
 import numpy as np
 import pytest
 
-from companion.barriers import LOG_T_CAP, circle_barrier, rectangle_barrier, wall_barrier
+from companion.barriers import LOG_T_CAP, box_barrier, circle_barrier, rectangle_barrier, wall_barrier
+from companion.cbf import CBFFilter
+from companion.errors import ConfigError
+from companion.maps import load_map
+from companion.params import CBFParams, CoreParams
 
 R_E = 0.25
 
@@ -217,3 +221,73 @@ def test_fill_rows_reports_non_finite_input() -> None:
     for args in ((bad, ok, ok), (ok, bad, ok), (ok, ok, bad)):
         code, m, _ = fill_rows(*args, settings, kinds, data, np.array([0]), 0.0, np.empty(6), np.empty(2), NO_FIELD)
         assert (code, m) == (-1, 0)
+
+
+# ---------------------------------------------------------------- the distance form (KIND_BOX)
+def _grown_box_distance(q: np.ndarray, hl: float, hw: float) -> float:
+    """Signed distance (m) from q (box frame) to the box of half sides hl, hw: by hand."""
+    d = np.abs(q) - np.array((hl, hw))
+    outside = math.hypot(max(d[0], 0.0), max(d[1], 0.0))
+    return outside if outside > 0.0 else float(max(d[0], d[1]))
+
+
+def test_box_barrier_is_the_signed_distance_to_the_minkowski_sum() -> None:
+    rng = np.random.default_rng(11)
+    for _ in range(400):
+        cx, cy, c, s, hl, hw = random_rectangle(rng)
+        q = rng.uniform(-3.0, 3.0, 2) * np.array([hl + R_E, hw + R_E])
+        x, y = cx + c * q[0] - s * q[1], cy + s * q[0] + c * q[1]
+        b = box_barrier(x, y, cx, cy, c, s, hl, hw, R_E)[0]
+        assert b == pytest.approx(_grown_box_distance(q, hl, hw) - R_E, abs=1e-12)
+    # hand-checked: a 2 m x 1 m box at the origin, r_e 0.25
+    assert box_barrier(2.0, 0.0, 0.0, 0.0, 1.0, 0.0, 1.0, 0.5, R_E)[:3] == pytest.approx((0.75, 1.0, 0.0))
+    corner = box_barrier(1.3, 0.9, 0.0, 0.0, 1.0, 0.0, 1.0, 0.5, R_E)  # 0.3, 0.4 beyond the corner: rho 0.5
+    assert corner[:3] == pytest.approx((0.25, 0.6, 0.8))
+    assert corner[3:] == pytest.approx((0.64 / 0.5, -0.48 / 0.5, 0.36 / 0.5))  # (I - n n^T) / rho
+    assert box_barrier(0.0, 0.2, 0.0, 0.0, 1.0, 0.0, 1.0, 0.5, R_E)[0] == pytest.approx(-0.3 - R_E)  # inside
+
+
+def test_box_barrier_gradient_and_hessian_match_finite_differences_rotated() -> None:
+    rng = np.random.default_rng(12)
+    checked = 0
+    while checked < 400:
+        cx, cy, c, s, hl, hw = random_rectangle(rng)
+        q = rng.uniform(-2.0, 2.0, 2) * np.array([hl + 1.0, hw + 1.0])
+        d = np.abs(q) - np.array((hl, hw))
+        if np.min(np.abs(d)) < 1e-3 or (d[0] < 0 and d[1] < 0):
+            continue  # the region seams (C^1, the Hessian jumps) and the inside (not smooth)
+        x, y = cx + c * q[0] - s * q[1], cy + s * q[0] + c * q[1]
+        fn = lambda px, py: box_barrier(px, py, cx, cy, c, s, hl, hw, R_E)  # noqa: E731
+        g, fd_g, H, fd_H = fd_check(fn, x, y, 1e-7)
+        assert math.hypot(*g) == pytest.approx(1.0)
+        assert_close(g, fd_g, 1.0, rtol=1e-5)
+        assert_close(H, fd_H, float(np.abs(H).max()), rtol=1e-3)
+        checked += 1
+
+
+def _head_on(form: str) -> float:
+    """An ideal double integrator (u = u_safe, 1 ms) flying at 1.2 m/s down the central
+    block's long axis at its north end; the closest it gets (m) to the true grown face."""
+    m = load_map("paper_hallway")
+    f = CBFFilter(m, CoreParams().with_updates(cbf={"rectangle_barrier": form}))
+    p, v, v_c = np.array((9.6, 6.25)), np.array((-1.2, 0.0)), np.array((-1.2, 0.0))
+    closest = math.inf
+    for _ in range(3000):
+        u = f.solve(p, v, (v_c - v) / 0.1).u
+        v = v + u * 0.001
+        p = p + v * 0.001
+        closest = min(closest, p[0] - (8.0 + m.vehicle_radius_m))
+    return closest
+
+
+def test_the_distance_form_stops_a_head_on_approach_the_super_ellipse_does_not_see() -> None:
+    # the super-ellipse (n = 19 along the block's axis) credits its curvature as braking
+    assert _head_on("super_ellipse") < -0.3  # 0.39 m into the grown box
+    # the distance form brakes in time: it stops within the 0.1 m margin, never inside it
+    assert CoreParams().cbf.rectangle_barrier == "distance"
+    assert 0.1 - 0.005 <= _head_on("distance") <= 0.2
+
+
+def test_an_unknown_rectangle_barrier_is_a_config_error_naming_it() -> None:
+    with pytest.raises(ConfigError, match=r"cbf\.rectangle_barrier: 'ellipse' is not one of distance, super_ellipse"):
+        CBFParams(rectangle_barrier="ellipse")

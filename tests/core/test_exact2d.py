@@ -179,7 +179,9 @@ def test_filter_qps_agree_with_piqp(hallway, states) -> None:
         result = f.solve(pos, vel, u_ref)
         if result.status is FilterStatus.UNCONSTRAINED:
             continue
-        problem, _ = f.problem(pos, vel, u_ref)
+        # every row: the filter culls and, when |u| exceeds its culling bound, re-solves wider
+        # (with the distance form a fast approach to a box can need |u| > |u_ref|)
+        problem, _ = f.problem(pos, vel, u_ref, cull=False)
         code, x, z = solve_qp2(problem.G, problem.h, -problem.q)
         pi = solve_problem(problem, "piqp")
         assert code >= 0 and pi.found

@@ -76,6 +76,64 @@ def test_the_same_push_without_the_filter_hits_the_wall(hallway) -> None:
     assert np.min(flight.column("clearance")) <= 0.0 + 1e-6
 
 
+_LONG_BOX_MAP = """
+name = "long_box"
+description = "a 6 m x 1 m box whose south end faces the start, 6.75 m up the field"
+altitude_m = 1.5
+vehicle_radius_m = 0.25
+
+[boundary]
+north_min = 0.0
+north_max = 20.0
+east_min = 0.0
+east_max = 10.0
+
+[[rectangles]]
+name = "long_box"
+center = [11.0, 5.0]
+size = [6.0, 1.0]
+yaw_deg = 0.0
+
+[start]
+north = 1.0
+east = 5.0
+yaw_deg = 0.0
+
+[[targets]]
+position = [5.0, 5.0]
+radius = 0.3
+"""
+
+
+def _push_at_the_box_end(tmp_path, rectangle_barrier: str) -> Flight:  # type: ignore[no-untyped-def]
+    from companion.maps import load_map
+    from companion.params import CBFParams
+
+    path = tmp_path / "long_box.toml"
+    path.write_text(_LONG_BOX_MAP)
+    m = load_map(path)
+    return run_flight(
+        m,
+        push_north(9.0),
+        operator_factory=lambda perceive: WallPusher(perceive, speed=1.5, delay_s=1.0),
+        control=ControlConfig(mode=CommandMode.FILTER),
+        config={"params": {"cbf": CBFParams(rectangle_barrier=rectangle_barrier)}},
+    )
+
+
+def test_filter_mode_stops_head_on_at_the_end_of_a_long_box(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Pushed at 1.5 m/s along a 6 m box's axis at its end: the distance-form barrier (the
+    default) stops the vehicle short of it. (Starting from rest the paper's super-ellipse
+    stops it too, at 0.26 m: accelerating, the vehicle passes through the speeds its row
+    does brake; what it misses is an approach that is already fast, see
+    tests/core/test_barriers.py.)"""
+    flight = _push_at_the_box_end(tmp_path, "distance")
+    assert flight.report is not None and flight.report.exit_code == 0
+    assert flight.column("north").max() > 6.5  # it flew up to the box (grown face at 7.75 m)
+    assert flight.column("clearance").min() > 0.0
+    assert flight.column("in_contact").max() == 0.0 and not flight.column("crashed").any()
+
+
 def test_the_demo_flies_the_rasterised_hallway_as_an_occupancy_grid(hallway, tmp_path) -> None:  # type: ignore[no-untyped-def]
     """Issue 13: the paper's hallway rasterised at 5 cm (map_server YAML + PGM) is all the
     service and the pilot know; the emulator flies the analytic hallway, and contact is
