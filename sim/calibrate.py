@@ -1,7 +1,7 @@
 """Calibrate the simulated pilot on the paper's numbers, with condition CBF held out.
 
 ``python -m sim.calibrate`` runs two stages on the default
-study (12 subjects x 8 trials, seed 0, the paper's map, servo 25 Hz / physics 50 Hz) and
+study (12 subjects x 8 trials, seed 0, the paper's map, servo 25 Hz / physics 200 Hz) and
 prints every grid point, the point chosen and whether it is the one published in
 :mod:`sim.pilot` (exit 0) or not (exit 1):
 
@@ -14,8 +14,9 @@ prints every grid point, the point chosen and whether it is the one published in
    each of the paper's PRF-vs-N metric results the run misses: D_total PRF > N (Tukey p <
    0.05) and V_avg, T_trial, T_collision PRF vs N n.s.
 
-CBF is never run here: every CBF result of the study is a prediction. Ties go to the
-first grid point in the order printed. ``--quick`` evaluates only the published point and
+CBF is never run here: every CBF result of the study is a prediction. A tie in loss goes
+to the point nearest the grid's centre (the middle of the prior ranges), then to the
+first in the order printed. ``--quick`` evaluates only the published point and
 its neighbours along each axis (what the tests run); the published point must still win.
 """
 
@@ -53,7 +54,7 @@ PAPER_N_FAILURES = 23
 PAPER_PRF_FAILURES = 25
 
 BASE_GRID: dict[str, tuple[float, ...]] = {
-    "v_pref": (1.30, 1.35, 1.40),
+    "v_pref": (1.20, 1.25, 1.30),
     "pos_noise_m": (0.070, 0.072, 0.075),
 }
 FORCE_GRID: dict[str, tuple[float, ...]] = {
@@ -155,6 +156,14 @@ def _grid(grid: dict[str, tuple[float, ...]], published: dict[str, float], quick
     return points
 
 
+def _off_centre(grid: dict[str, tuple[float, ...]], values: dict[str, float]) -> int:
+    """Grid steps from the grid's centre (its prior): how both stages break ties. Several
+    parameters fitted to a few counts trade off along a ridge; a tie goes to the point
+    nearest the middle of the prior ranges, then to the first in the order printed (an
+    even-length axis counts its lower middle value as the centre)."""
+    return sum(abs(axis.index(values[name]) - (len(axis) - 1) // 2) for name, axis in grid.items())
+
+
 def _config(population: Population, conditions: tuple[Condition, ...], seed: int) -> StudyConfig:
     return StudyConfig(conditions=conditions, population=population, seed=seed)
 
@@ -172,7 +181,7 @@ def calibrate_base(
         gp = GridPoint(values, base_loss(fails), f"N failures {fails}, mean T_trial of successes {t_trial:.1f} s")
         points.append(gp)
         report(f"  base {values}: loss {gp.loss:.3g}; {gp.summary}")
-    best = min(points, key=lambda g: g.loss)  # min keeps the first of equals
+    best = min(points, key=lambda g: (g.loss, _off_centre(BASE_GRID, g.values)))
     return best.values, points
 
 
@@ -195,7 +204,7 @@ def calibrate_force(
         gp = GridPoint(values, loss, summary)
         points.append(gp)
         report(f"  force {values}: loss {loss:.3g}; {summary}")
-    best = min(points, key=lambda g: g.loss)
+    best = min(points, key=lambda g: (g.loss, _off_centre(FORCE_GRID, g.values)))
     return best.values, points
 
 

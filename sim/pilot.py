@@ -33,7 +33,7 @@ literature or the paper):
   tracking, McRuer's crossover model tau_e ~ 0.2-0.35 s (McRuer & Jex 1967).
 - ``lookahead_s`` ~ N(1.0, 0.15) s: preview time of steering (Land & Horwood 1995 "far
   point" ~ 1 s ahead).
-- ``v_pref`` lognormal, median *calibrated* 1.35 m/s, sigma 0.15: cruise speed preference
+- ``v_pref`` lognormal, median *calibrated* 1.25 m/s, sigma 0.15: cruise speed preference
   ("as quickly as possible, without colliding"); the only guidance in the project is the
   "mean speed ~0.5-1 m/s" note in :mod:`sim.vehicle`.
 - ``a_lat`` lognormal, median 1.1 m/s^2, sigma 0.25: lateral acceleration the pilot
@@ -112,24 +112,27 @@ no force (condition N) none of them acts, so condition N is the base pilot uncha
   IEEE Trans Haptics 1:121).
 
 Calibration (``python -m sim.calibrate``: 12 subjects x 8 trials, seed 0, the paper's
-map, servo 25 Hz / physics 50 Hz, the study's default rates; CBF is never run). Which
-condition informed which parameter:
+map, servo 25 Hz / physics 200 Hz, the study's default rates; CBF is never run). Which
+condition informed which parameter (a tie in loss goes to the point nearest the grid's
+centre, the middle of the prior ranges):
 
 - **Stage 1, condition N -> the base pilot.** The medians of ``v_pref`` and
   ``pos_noise_m`` on a grid, loss |failures - 23| (the paper's 23 of 96). With no force,
   nothing of the force response acts. N failures of 96 | mean T_trial of successes (s)::
 
       v_pref | pos_noise_m   0.070       0.072       0.075
-      1.30                   15 | 32.1   18 | 32.0   19 | 32.3
-      1.35                   17 | 31.6   22 | 31.8   26 | 31.9
-      1.40                   18 | 31.1   21 | 31.2   28 | 31.6
+      1.20                   19 | 33.6   20 | 33.9   23 | 34.1
+      1.25                   22 | 33.3   23 | 33.0   24 | 33.2
+      1.30                   22 | 32.9   24 | 32.8   27 | 32.8
 
-  Chosen: v_pref 1.35 m/s, pos_noise 0.072 m (22 failures). (A first version with a 0.5 m
-  minimum aim distance crashed 36/96 at 1.45 / 0.08; the 1.0 m minimum, Land & Horwood's
-  far point, brought that to 28 before this grid.) T_trial hardly moves with v_pref
-  (corners and targets cap the speed) and was not tuned. The crashes come mostly from
-  noisy perception while flying sideways or backwards along the east lane, and from
-  overshoot at the corners.
+  Chosen: v_pref 1.25 m/s, pos_noise 0.072 m (23 failures; 1.20 / 0.075 ties and is off
+  the centre). Speed and noise trade off along a ridge that one count cannot resolve.
+  (At the earlier 50 Hz physics the same grid centred on 1.35 / 0.072; a first version
+  with a 0.5 m minimum aim distance crashed 36/96 at 1.45 / 0.08, the 1.0 m minimum, Land
+  & Horwood's far point, brought that to 28.) T_trial hardly moves with v_pref (corners
+  and targets cap the speed) and was not tuned. The crashes come mostly from noisy
+  perception while flying sideways or backwards along the east lane, and from overshoot
+  at the corners.
 - **Stage 2, condition PRF (against stage 1's N trials) -> the response to force.**
   ``distraction_gain`` x ``distraction_tau_s`` x ``trust_loss_per_s`` on a grid; loss
   |failures - 25| / 5 (the paper's 25 of 96, in Poisson s.d.) + 1 for each PRF-vs-N
@@ -137,21 +140,22 @@ condition informed which parameter:
   T_collision n.s.). PRF failures of 96, D_total PRF - N (m), loss::
 
       gain tau | trust loss 1/s:  1.0               2.0               4.0
-      1.0  0.5                    24 -0.45 m 3.2    22 +0.22 m 1.6    22 +0.37 m 2.6
-      1.0  1.0                    21 -0.04 m 3.8    20 +0.48 m 3.0    29 +0.34 m 1.8
-      1.5  0.5                    25 +0.17 m 1.0    22 +0.42 m 1.6    28 +0.68 m 1.6
-      1.5  1.0                    23 +0.49 m 2.4    32 +0.97 m 2.4    38 +1.03 m 5.6
-      2.0  0.5                    24 +0.86 m 1.2    34 +0.59 m 3.8    39 +1.28 m 5.8
-      2.0  1.0                    26 +0.84 m 2.2    41 +0.76 m 6.2    45 +1.80 m 7.0
+      1.0  0.5                    21 -0.56 m 2.8    22 +0.28 m 2.6    27 +1.88 m 2.4
+      1.0  1.0                    25 -0.41 m 1.0    26 +0.61 m 2.2    33 +0.97 m 3.6
+      1.5  0.5                    25 +0.24 m 1.0    30 +0.19 m 3.0    35 +1.31 m 5.0
+      1.5  1.0                    29 +0.44 m 1.8    36 +1.25 m 4.2    42 +1.95 m 6.4
+      2.0  0.5                    26 +0.46 m 1.2    35 +2.00 m 4.0    37 +1.35 m 4.4
+      2.0  1.0                    29 +1.10 m 3.8    40 +2.02 m 6.0    49 +1.86 m 7.8
 
-  Chosen: distraction gain 1.5, tau 0.5 s, trust loss 1 /s (25 failures; D_total +0.17 m,
-  n.s., the one miss). No grid point gives the paper's pair of PRF about as safe as N and
-  travelling significantly further: in this model the extra distance comes with the
-  extra noise, and with it extra crashes (the 2.0 / 0.5 / 1.0 point: D_total +0.86 m,
-  p 0.03, but T_trial +1.26 s, p 0.04).
+  Chosen: distraction gain 1.5, tau 0.5 s, trust loss 1 /s (25 failures; D_total +0.24 m,
+  n.s., the one miss; 1.0 / 1.0 / 1.0 ties and is further off the centre). No grid point
+  gives the paper's pair of PRF about as safe as N *and* travelling significantly
+  further: in this model the extra distance comes with the extra noise, and with it extra
+  crashes, and (at these rates) a lower V_avg (the points with D_total significant, e.g.
+  2.0 / 0.5 / 2.0: +2.0 m, p 0.004, fail 35 times, with V_avg and T_trial significant).
 
 Drawing other subjects moves every count a lot: with the base pilot and a plain-spring
-hand, N gave 22, 15 and 6 failures with seeds 0, 1 and 2, more than the Poisson noise
+hand (at the earlier 50 Hz physics), N gave 22, 15 and 6 failures with seeds 0, 1 and 2, more than the Poisson noise
 sqrt(23) ~ 5 of the paper's own count. The calibration is of this population (seed 0),
 as the paper's numbers are of its 12 subjects. Before the response to force (a hand that
 was a spring), the same population gave PRF 15 and CBF 8 failures: PRF helped, unlike
@@ -246,7 +250,7 @@ _FR = ForceResponse()
 class PilotParams:
     """One subject's parameters (units in the names; see the module docstring)."""
 
-    v_pref: float = 1.35  # m/s
+    v_pref: float = 1.25  # m/s
     a_lat: float = 1.1  # m/s^2
     a_dec: float = 1.5  # m/s^2
     reaction_s: float = 0.25  # s
@@ -297,7 +301,7 @@ class Population:
     Lognormal entries are (median, sigma of log); normal entries (mean, sd, lo, hi).
     """
 
-    v_pref: tuple[float, float] = (1.35, 0.15)
+    v_pref: tuple[float, float] = (1.25, 0.15)
     a_lat: tuple[float, float] = (1.1, 0.25)
     a_dec: tuple[float, float] = (1.5, 0.2)
     hand_k: tuple[float, float] = (120.0, 0.25)

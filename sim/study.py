@@ -6,8 +6,8 @@ counterbalanced order (Williams Latin square); a trial starts at the first non-z
 velocity command and ends over the last target or at a crash (``max_trial_s`` bounds it:
 outcome "timeout", not a failure).
 
-One trial in lockstep (all at ``servo_hz``: 25 Hz by default, the rate the pilot model was
-calibrated at; the service runs 1 kHz)::
+One trial in lockstep (the control law at ``servo_hz``: 25 Hz by default, the rate the
+pilot model was calibrated at; the service runs 1 kHz)::
 
     SimDevice.read()        -> the pilot's hand acts, the stylus integrates one period
     TeleopController.step() -> velocity setpoint + force (the service's per-tick law)
@@ -15,14 +15,18 @@ calibrated at; the service runs 1 kHz)::
     SimDevice.command_force(force)   the rendered force moves the stylus next period
     Vehicle.set_setpoint(); Vehicle.step(dt)   the emulator's physics
 
-Below 100 Hz (``min_physics_hz``) the physics (stylus, hand, vehicle) is sub-stepped with
-the force and setpoint held between servo ticks: the hand-stylus mass-spring-damper is
-unstable under semi-implicit Euler at 25 Hz. The pilot decides at its own fixed 25 Hz
-and draws its noise on that clock, so a trial's random stream is the same at every servo
-rate and rates can be compared trial by trial (``benchmarks/bench_study.py``, the full
-study: 257 of 288 trials ended the same way at 25 Hz / 50 Hz as at 1 kHz, and the
-failure-rate ratios agreed within their CIs, but D_total and T_trial were 1-3 % shorter
-at 25 Hz, CIs excluding 0, enough to change the V_avg test's verdict).
+Below ``min_physics_hz`` (200 Hz by default) the physics (stylus, hand, vehicle) is
+sub-stepped with the force and setpoint held between servo ticks: the hand-stylus
+mass-spring-damper is unstable under semi-implicit Euler at 25 Hz. The pilot decides at
+its own fixed 25 Hz and draws its noise on that clock, so a trial's random stream is the
+same at every servo rate and rates can be compared trial by trial
+(``benchmarks/bench_study.py``, the full study). At 25 Hz / 50 Hz, the rates of an
+earlier calibration, D_total and T_trial were 1-3 % shorter than at 1 kHz in every
+condition, CIs excluding 0: the hand-stylus spring integrated at 50 Hz. At 25 Hz / 200 Hz
+against 1 kHz, 267 of 288 trials end the same way, but 6 of 18 differences (failures,
+log rate ratios, condition means; 95 % CIs from a bootstrap over subjects) exclude 0,
+among them N's failures (1 kHz - 25 Hz: -5, CI -10..-1): the servo rate still matters,
+and 1 kHz is the faithful rate (see the README's study section).
 
 Trials run in parallel through a pluggable :class:`TrialExecutor`: local processes by
 default (:class:`LocalExecutor`), :class:`SerialExecutor`, or :class:`RayExecutor`
@@ -75,15 +79,16 @@ __all__ = [
 CONDITION_CODES = {c: i for i, c in enumerate(Condition)}
 
 #: Lowest rate (Hz) at which the stylus-hand mass-spring-damper and the vehicle are
-#: integrated: semi-implicit Euler of the hand (k ~ 120 N/m + the CBF loop's ~150 N/m,
-#: c ~ 9 N s/m, m ~ 0.3 kg) is unstable at 25 Hz and accurate at >= 100 Hz.
+#: integrated when a config does not say: semi-implicit Euler of the hand (k ~ 120 N/m +
+#: the CBF loop's ~150 N/m, c ~ 9 N s/m, m ~ 0.3 kg) is unstable at 25 Hz.
 MIN_PHYSICS_HZ = 100.0
 
 #: The rates the pilot model was calibrated at (``sim/calibrate.py``), the study's default:
-#: servo 25 Hz, physics 50 Hz. ``benchmarks/bench_study.py`` runs the full study at these
-#: and at the service's 1 kHz side by side.
+#: servo 25 Hz, physics 200 Hz. ``benchmarks/bench_study.py`` runs the full study at these
+#: and at the service's 1 kHz side by side (see the module docstring: 200 Hz physics
+#: removed the 50 Hz bias of D_total and T_trial; the 25 Hz servo still moves N's failures).
 CALIBRATED_SERVO_HZ = 25.0
-CALIBRATED_PHYSICS_HZ = 50.0
+CALIBRATED_PHYSICS_HZ = 200.0
 
 
 # ------------------------------------------------------------------------ protocol

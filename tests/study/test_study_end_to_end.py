@@ -10,6 +10,8 @@ import pytest
 from companion.cli import main
 from companion.feedback import Condition
 from sim.study import (
+    CALIBRATED_PHYSICS_HZ,
+    CALIBRATED_SERVO_HZ,
     SerialExecutor,
     StudyConfig,
     latin_square,
@@ -19,8 +21,8 @@ from sim.study import (
     trial_specs,
 )
 
-SERVO_HZ = 25.0  # the benchmark rate: fast enough for the test suite
-PHYSICS_HZ = 50.0
+SERVO_HZ = CALIBRATED_SERVO_HZ  # the default rates: fast enough for the test suite
+PHYSICS_HZ = CALIBRATED_PHYSICS_HZ
 
 
 def test_latin_square_is_balanced() -> None:
@@ -42,7 +44,7 @@ def test_physics_substeps() -> None:
 
 def test_cli_small_study_writes_table_and_report(tmp_path: Path) -> None:
     out = tmp_path / "run"
-    code = main(["study", "--subjects", "2", "--trials", "2", "--servo-hz", "25", "--min-physics-hz", "50",
+    code = main(["study", "--subjects", "2", "--trials", "2", "--servo-hz", "25", "--min-physics-hz", "200",
                  "--workers", "2", "--out", str(out), "--no-progress", "--seed", "3"])  # fmt: skip
     assert code == 0
     with (out / "trials.csv").open() as fh:
@@ -61,7 +63,7 @@ def test_cli_small_study_writes_table_and_report(tmp_path: Path) -> None:
     # the seven findings, CBF's marked as predictions, and the calibration fit apart from them
     assert "## The paper's findings" in report and report.count("held out (prediction)") == 6
     assert report.count("| calibration conditions |") == 1 and "## Calibration fit" in report
-    assert "| base pilot medians: v_pref 1.35, pos_noise_m 0.072 | N |" in report
+    assert "| base pilot medians: v_pref 1.25, pos_noise_m 0.072 | N |" in report
     for fig in ("fig3_failures.png", "fig4_metrics.png"):
         data = (out / fig).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
