@@ -907,6 +907,12 @@ class Service:
                         self.telemetry.event(t, level, text)
             seen = len(events)
             if not servo.alive:
+                # a servo process's reader thread records why just after the process ends
+                # (CI once saw the death before the reason): wait for it, at most 1 s
+                for _ in range(20):
+                    if servo.error is not None:
+                        break
+                    await asyncio.sleep(0.05)
                 raise servo.error or RuntimeError("servo loop stopped")
             await asyncio.sleep(0.05)
 
