@@ -113,6 +113,28 @@ def circle_barrier(
 
 
 @njit(cache=True, fastmath=False)
+def _to_box_frame(x: float, y: float, cx: float, cy: float, c: float, s: float) -> tuple[float, float]:
+    """The point (m) in a box's frame: q = R(yaw)^T (x - centre)."""
+    dx = x - cx
+    dy = y - cy
+    return c * dx + s * dy, -s * dx + c * dy
+
+
+@njit(cache=True, fastmath=False)
+def _to_map_frame(
+    c: float, s: float, g1: float, g2: float, h1: float, h12: float, h2: float
+) -> tuple[float, float, float, float, float]:
+    """A box-frame gradient and Hessian back to the map frame: g_w = R g, H_w = R H R^T with
+    R = [[c, -s], [s, c]]; returns (g_x, g_y, H_xx, H_xy, H_yy)."""
+    gx = c * g1 - s * g2
+    gy = s * g1 + c * g2
+    hxx = c * c * h1 - 2.0 * c * s * h12 + s * s * h2
+    hyy = s * s * h1 + 2.0 * c * s * h12 + c * c * h2
+    hxy = c * s * (h1 - h2) + (c * c - s * s) * h12
+    return gx, gy, hxx, hxy, hyy
+
+
+@njit(cache=True, fastmath=False)
 def rectangle_barrier(
     x: float,
     y: float,
@@ -125,10 +147,7 @@ def rectangle_barrier(
     r_e: float,
 ) -> tuple[float, float, float, float, float, float]:
     """Box as the paper's super-ellipse: (b, g_x, g_y, H_xx, H_xy, H_yy), b dimensionless."""
-    dx = x - cx
-    dy = y - cy
-    q1 = cos_yaw * dx + sin_yaw * dy
-    q2 = -sin_yaw * dx + cos_yaw * dy
+    q1, q2 = _to_box_frame(x, y, cx, cy, cos_yaw, sin_yaw)
     a1 = half_length + r_e
     a2 = half_width + r_e
     n1 = 2.0 * a1 / r_e
@@ -170,14 +189,7 @@ def rectangle_barrier(
     h1 *= scale
     h2 *= scale
     h12 *= scale
-    # rotate to the map frame: g_w = R g, H_w = R H R^T with R = [[c, -s], [s, c]]
-    c = cos_yaw
-    s = sin_yaw
-    gx = c * g1 - s * g2
-    gy = s * g1 + c * g2
-    hxx = c * c * h1 - 2.0 * c * s * h12 + s * s * h2
-    hyy = s * s * h1 + 2.0 * c * s * h12 + c * c * h2
-    hxy = c * s * (h1 - h2) + (c * c - s * s) * h12
+    gx, gy, hxx, hxy, hyy = _to_map_frame(cos_yaw, sin_yaw, g1, g2, h1, h12, h2)
     return b, gx, gy, hxx, hxy, hyy
 
 
@@ -194,10 +206,7 @@ def box_barrier(
     r_e: float,
 ) -> tuple[float, float, float, float, float, float]:
     """Box as its signed distance less r_e: (b, g_x, g_y, H_xx, H_xy, H_yy), b in m."""
-    dx = x - cx
-    dy = y - cy
-    q1 = cos_yaw * dx + sin_yaw * dy
-    q2 = -sin_yaw * dx + cos_yaw * dy
+    q1, q2 = _to_box_frame(x, y, cx, cy, cos_yaw, sin_yaw)
     s1 = 1.0 if q1 >= 0.0 else -1.0
     s2 = 1.0 if q2 >= 0.0 else -1.0
     d1 = abs(q1) - half_length
@@ -219,13 +228,7 @@ def box_barrier(
     else:
         b = d2 - r_e
         n1, n2 = 0.0, s2
-    c = cos_yaw
-    s = sin_yaw
-    gx = c * n1 - s * n2
-    gy = s * n1 + c * n2
-    hxx = c * c * h1 - 2.0 * c * s * h12 + s * s * h2
-    hyy = s * s * h1 + 2.0 * c * s * h12 + c * c * h2
-    hxy = c * s * (h1 - h2) + (c * c - s * s) * h12
+    gx, gy, hxx, hxy, hyy = _to_map_frame(cos_yaw, sin_yaw, n1, n2, h1, h12, h2)
     return b, gx, gy, hxx, hxy, hyy
 
 
