@@ -27,7 +27,7 @@ Three kinds, each b(x) >= 0 on the safe side, x the vehicle centre (m, map NED f
   as b = T_c (1 + ln(T/T_c)) - 1, which is finite, increasing and C^1 at the seam.
   At q_i = 0 the term and its derivatives are exactly 0 (n_i > 2 because L, W > 0).
 
-- **box** (the same rectangle, ``CBFParams.rectangle_barrier = "distance"``, the default):
+- **box** (the same rectangle, ``CBFParams.rectangle_barrier = "distance"``, opt-in):
   b = the signed distance from x to the box, less r_e, in metres: zero exactly on the
   Minkowski sum of box and vehicle disk (its corners rounded by r_e). Gradient the unit
   normal; Hessian 0 beside a side and (I - n n^T)/rho beyond a corner (rho: distance to

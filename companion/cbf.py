@@ -164,7 +164,7 @@ class BarrierSet:
     """
 
     def __init__(
-        self, m: Map, radius_m: float, *, sensor_capacity: int = 0, rectangle_barrier: str = "distance"
+        self, m: Map, radius_m: float, *, sensor_capacity: int = 0, rectangle_barrier: str = "super_ellipse"
     ) -> None:
         """``rectangle_barrier``: "distance" (KIND_BOX) or "super_ellipse" (KIND_RECTANGLE)."""
         walls = m.all_walls()

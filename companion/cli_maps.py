@@ -129,7 +129,7 @@ def draw_map(m: Map, out: Path) -> None:
         pts = [(rect.center[1] + s * x + c * y, rect.center[0] + c * x - s * y) for x, y in corners]
         ax.add_patch(Polygon(pts, closed=True, facecolor="0.6", edgecolor="black", linewidth=0.5))
         if not many:
-            zero_set = rectangle_zero_set(rect.center, rect.size, rect.yaw, r, form="distance")
+            zero_set = rectangle_zero_set(rect.center, rect.size, rect.yaw, r)
             outline = [(east, north) for north, east in zero_set]
             ax.add_patch(Polygon(outline, closed=True, fill=False, edgecolor="tab:red", linestyle="--", linewidth=1))
     for circle in m.circles:

@@ -49,11 +49,13 @@ class CBFParams:
       deciding that a barrier cannot bind; the filter raises it when u_ref or the solution
       is larger, so culling never changes the QP's answer (see :mod:`companion.cbf`).
     - ``slack_weight``: penalty on the shared slack of the infeasible fallback QP.
-    - ``rectangle_barrier``: "distance" (default: the signed distance to the box less
-      r_e, zero on the exact Minkowski sum, in metres like walls and pillars) or
-      "super_ellipse" (the paper's, Sec. IV). The super-ellipse's curvature lets a fast
-      approach along a long box's axis pass the CBF row unbraked; see
-      :mod:`companion.barriers`.
+    - ``rectangle_barrier``: "super_ellipse" (default, the paper's, Sec. IV) or "distance"
+      (the signed distance to the box less r_e, zero on the exact Minkowski sum, in metres
+      like walls and pillars). The super-ellipse's curvature lets a fast approach along a
+      long box's axis pass the CBF row unbraked (see :mod:`companion.barriers`); the
+      distance form is not the default yet: its Hessian jumps where a rounded corner meets
+      a side, and at 1 kHz a vehicle leaving a corner at 2.7 m/s overshot the zero set by
+      0.8 mm (``tests/core/test_closed_loop.py`` found it).
     - ``recovery_speed_mps`` (m/s): in ``filter``/``both`` mode, while the vehicle is inside
       a barrier (b < 0), the safe command is limited to this speed: the QP's way out of a
       deep violation asks for large accelerations (p^2 |b|), which v + tau u turns into a
@@ -67,7 +69,7 @@ class CBFParams:
     cull_accel: float = 10.0
     slack_weight: float = 1.0e6
     recovery_speed_mps: float = 0.5
-    rectangle_barrier: str = "distance"
+    rectangle_barrier: str = "super_ellipse"
 
     def __post_init__(self) -> None:
         if self.rectangle_barrier not in RECTANGLE_BARRIERS:

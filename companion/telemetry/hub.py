@@ -560,11 +560,11 @@ def _circle_strip(center: tuple[float, float], radius: float, z: float, k: int =
 def _superellipse_strip(
     center: tuple[float, float], size: tuple[float, float], yaw: float, r: float, z: float, rays: int = 120
 ) -> np.ndarray:
-    """Zero level set of the filter's default rectangle barrier (the distance form: the box
-    grown by ``r``, corners rounded) at height ``z``, as ``haptic-cbf maps show`` draws it."""
+    """Zero level set of the filter's default rectangle barrier (the super-ellipse) at
+    height ``z``, as ``haptic-cbf maps show`` draws it."""
     from companion.barriers import rectangle_zero_set
 
-    points = rectangle_zero_set(center, size, yaw, r, rays, form="distance")
+    points = rectangle_zero_set(center, size, yaw, r, rays)
     return np.column_stack((points, np.full(len(points), z)))
 
 

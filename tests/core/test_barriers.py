@@ -284,7 +284,6 @@ def test_the_distance_form_stops_a_head_on_approach_the_super_ellipse_does_not_s
     # the super-ellipse (n = 19 along the block's axis) credits its curvature as braking
     assert _head_on("super_ellipse") < -0.3  # 0.39 m into the grown box
     # the distance form brakes in time: it stops within the 0.1 m margin, never inside it
-    assert CoreParams().cbf.rectangle_barrier == "distance"
     assert 0.1 - 0.005 <= _head_on("distance") <= 0.2
 
 

@@ -122,8 +122,8 @@ def _push_at_the_box_end(tmp_path, rectangle_barrier: str) -> Flight:  # type: i
 
 
 def test_filter_mode_stops_head_on_at_the_end_of_a_long_box(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    """Pushed at 1.5 m/s along a 6 m box's axis at its end: the distance-form barrier (the
-    default) stops the vehicle short of it. (Starting from rest the paper's super-ellipse
+    """Pushed at 1.5 m/s along a 6 m box's axis at its end: the distance-form barrier
+    (opt-in) stops the vehicle short of it. (Starting from rest the paper's super-ellipse
     stops it too, at 0.26 m: accelerating, the vehicle passes through the speeds its row
     does brake; what it misses is an approach that is already fast, see
     tests/core/test_barriers.py.)"""
