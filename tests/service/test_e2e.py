@@ -76,42 +76,11 @@ def test_the_same_push_without_the_filter_hits_the_wall(hallway) -> None:
     assert np.min(flight.column("clearance")) <= 0.0 + 1e-6
 
 
-_LONG_BOX_MAP = """
-name = "long_box"
-description = "a 6 m x 1 m box whose south end faces the start, 6.75 m up the field"
-altitude_m = 1.5
-vehicle_radius_m = 0.25
-
-[boundary]
-north_min = 0.0
-north_max = 20.0
-east_min = 0.0
-east_max = 10.0
-
-[[rectangles]]
-name = "long_box"
-center = [11.0, 5.0]
-size = [6.0, 1.0]
-yaw_deg = 0.0
-
-[start]
-north = 1.0
-east = 5.0
-yaw_deg = 0.0
-
-[[targets]]
-position = [5.0, 5.0]
-radius = 0.3
-"""
-
-
 def _push_at_the_box_end(tmp_path, rectangle_barrier: str) -> Flight:  # type: ignore[no-untyped-def]
     from companion.maps import load_map
     from companion.params import CBFParams
 
-    path = tmp_path / "long_box.toml"
-    path.write_text(_LONG_BOX_MAP)
-    m = load_map(path)
+    m = load_map("long_box")
     return run_flight(
         m,
         push_north(9.0),

@@ -217,10 +217,14 @@ def fly(
     state_file: Path | None = None,
     timeout_s: float = 240.0,
     lidar: Any = None,
+    map_path: Path | None = None,
+    device_factory: Any = None,
 ) -> SitlFlight:
     """Fly ``scenario`` through the real service against ``sitl``; returns the flight.
     ``lidar``: a :class:`sim.lidar.LidarConfig`: a MAVLink lidar on the vehicle
-    (:class:`sim.sitl.LidarBridge` fed from the SITL's truth), as ``flight.lidar``."""
+    (:class:`sim.sitl.LidarBridge` fed from the SITL's truth), as ``flight.lidar``.
+    ``map_path``: a map TOML to fly instead of ``paper_hallway``. ``device_factory``: the
+    service opens the device with it in its servo process (``flight.hand`` is then unused)."""
     from companion.controller import CommandMode
     from companion.maps import load_map
     from companion.service.app import Service
@@ -232,7 +236,7 @@ def fly(
         relay = UdpRelay(sitl.vehicle_port, service_port)
         truth = sitl.truth
         hand = Hand()
-        m = load_map("paper_hallway")
+        m = load_map(map_path if map_path is not None else "paper_hallway")
         cfg = ServiceConfig(
             control=ControlConfig(mode=CommandMode(mode), auto_engage=True),
             vehicle=VehicleConfig(url=f"udpin://127.0.0.1:{service_port}", connect_timeout_s=60.0),
@@ -241,9 +245,13 @@ def fly(
         )
         for section, values in (config_changes or {}).items():
             cfg = replace(cfg, **{section: replace(getattr(cfg, section), **values)})
-        device = create_device("sim", operator=hand, realtime=True)
-        device.open()
-        service = Service(cfg, device=device, map=m)
+        device = None
+        if device_factory is not None:
+            service = Service(cfg, device_factory=device_factory, map=m)
+        else:
+            device = create_device("sim", operator=hand, realtime=True)
+            device.open()
+            service = Service(cfg, device=device, map=m)
         flight = SitlFlight(service, relay, hand, sitl, truth)
         previous_forward = truth.forward if truth is not None else None
         if lidar is not None:
@@ -270,7 +278,8 @@ def fly(
             if stop_when_done:
                 stop.set()
             flight.report = await asyncio.wait_for(task, 60.0)
-            device.close()
+            if device is not None:
+                device.close()
             if flight.lidar is not None:
                 truth.forward = previous_forward
                 flight.lidar.close()

@@ -9,8 +9,10 @@ import asyncio
 import math
 import time
 
+import numpy as np
 import pytest
 from conftest import (
+    ROOT,
     SitlFlight,
     fly,
     needs_ardupilot,
@@ -350,3 +352,101 @@ def test_the_demo_operator_re_engages_after_the_event_loop_stalls(autopilot: str
     assert result.reengagements[:1] == ["event loop stalled"]
     assert len(result.targets_reached) == result.targets_total == 5
     assert result.min_clearance_truth >= 0.0
+
+
+# ------------------------------------------------------------------ the box barrier
+@pytest.mark.parametrize("autopilot", AUTOPILOTS)
+def test_a_head_on_push_at_a_long_box_stays_clear(autopilot: str, run_dir) -> None:  # type: ignore[no-untyped-def]
+    """The distance-form box barrier (``rectangle_barrier = "distance"``) on a real autopilot:
+    the hand pushes at 1.5 m/s along ``long_box``'s axis at its end (filter mode) for 10 s;
+    judged on the simulator's truth, with the map placed at the true boot pose. The filter
+    brakes at the face; any sideways drift then slides the vehicle round the rounded corner
+    (the safe command nearest the push), which is fine as long as it never touches."""
+    from companion.maps import load_map
+    from companion.params import CBFParams
+    from companion.placement import MapPlacement
+
+    sitl = start(autopilot, run_dir)
+    map_path = ROOT / "hallway_maps" / "long_box.toml"
+
+    async def scenario(flight: SitlFlight) -> None:
+        await until_flying(flight)
+        flight.mark("push")
+        flight.hand.command(forward_mps=1.5)
+        await asyncio.sleep(10.0)
+        flight.hand.command()
+        await asyncio.sleep(1.0)
+
+    try:
+        flight = fly(sitl, scenario, map_path=map_path,
+                     config_changes={"params": {"cbf": CBFParams(rectangle_barrier="distance")}})  # fmt: skip
+    finally:
+        sitl.stop()
+    show_events(flight)
+    m = load_map(map_path)
+    boot = flight.truth.boot_pose()
+    assert boot is not None
+    true_map = MapPlacement.at_start_pose(m, *boot)
+    rows = flight.truth.array()
+    pushed = rows[rows[:, 0] >= flight.marks["push"]]
+    pts = np.array([true_map.to_map(n, e) for n, e in pushed[:, 1:3]])
+    clearance = np.array([m.clearance(p) for p in pts]) - m.vehicle_radius_m
+    box = m.rectangles[0]
+    to_box = np.array([box.center[0] - box.size[0] / 2 - m.vehicle_radius_m, box.center[1]])  # the grown face's middle
+    first_near = next((i for i, c in enumerate(clearance) if c < 0.6), len(pts) - 1)
+    print(f"{autopilot} long box, distance barrier: min truth clearance {clearance.min():.3f} m over {len(pts)} "
+          f"fixes; first within 0.6 m at {np.round(pts[first_near], 2)} (the grown face's middle "
+          f"{np.round(to_box, 2)}), furthest north {pts[:, 0].max():.2f} m, east {pts[:, 1].min():.2f}.."
+          f"{pts[:, 1].max():.2f} m")  # fmt: skip
+    assert clearance.min() < 0.6  # it flew up to the box
+    assert clearance.min() > 0.0
+
+
+# ------------------------------------------------------------------ the servo process
+@pytest.mark.parametrize("autopilot", AUTOPILOTS)
+def test_a_killed_servo_process_leaves_the_vehicle_holding(autopilot: str, run_dir) -> None:  # type: ignore[no-untyped-def]
+    """The servo loop in its own process (the default), holding the demo's simulated Touch
+    and pilot, flying the hallway; the servo process is SIGKILLed. The service's setpoint
+    watchdog brakes and holds, and the run fails with the servo's reason. Judged from the
+    autopilot's own log."""
+    import os
+    import signal
+
+    from companion.maps import load_map
+    from companion.params import CoreParams
+    from companion.service.demo import DemoTouch
+
+    sitl = start(autopilot, run_dir)
+    touch = DemoTouch(load_map("paper_hallway"), CoreParams().teleop, {})
+
+    async def scenario(flight: SitlFlight) -> None:
+        await until_flying(flight)
+        service = flight.service
+
+        def moving() -> bool:
+            v = service.vehicle_box.snapshot()
+            return v is not None and math.hypot(v.velocity[0], v.velocity[1]) > 0.3
+
+        await wait_until(moving, 30.0, "the pilot to fly")
+        servo = service.servo
+        assert servo is not None and getattr(servo, "pid", None), "the servo is not a process"
+        flight.mark("kill")
+        os.kill(servo.pid, signal.SIGKILL)
+        await asyncio.sleep(5.0)  # the service ends by itself; the vehicle holds
+
+    try:
+        flight = fly(sitl, scenario, device_factory=touch)
+    finally:
+        sitl.stop()
+    show_events(flight)
+    tl = timeline(sitl)
+    t_kill = flight.relay.to_boot(flight.marks["kill"])
+    v0 = tl.max_speed(t_kill - 0.5, t_kill)
+    hold = tl.first_mode_after(t_kill, HOLD[autopilot]) - t_kill
+    stopped = tl.stopped_after(t_kill, 0.2) - t_kill
+    print(f"{autopilot} killed servo: {v0:.2f} m/s, hold mode +{hold:.2f} s, stopped +{stopped:.2f} s, exit "
+          f"{flight.report.exit_code} ({flight.report.reason}); modes {tl.modes}")  # fmt: skip
+    assert flight.report.exit_code == 1 and "servo process ended on its own" in flight.report.reason
+    assert hold <= 2.0
+    assert stopped <= 3.0
+    assert tl.mode_at(tl.truth_t[-1]) in HOLD[autopilot]
