@@ -1,12 +1,13 @@
 """Benchmark of the simulated user study (sim/study.py).
 
 1. The default study, as ``haptic-cbf study`` runs it (12 subjects x 3 conditions x 8
-   trials at the calibrated 25 Hz servo / 50 Hz physics), on all workers. Target: <= 60 s
-   on 2 cores. ``--serial`` adds a one-worker run for the speed-up.
+   trials at the calibrated rates, servo 200 Hz / physics 200 Hz), on all workers.
+   Target: <= 60 s on 2 cores. ``--serial`` adds a one-worker run for the speed-up.
 2. The same full study at the service's 1 kHz, and the two side by side: the paper's seven
    findings at each rate, outcomes trial by trial (same seeds), and the differences
-   (1 kHz - 25 Hz) of failures per condition, of the log failure-rate ratios and of each
-   metric's condition means, with 95 % CIs from a bootstrap over subjects.
+   (1 kHz - the calibrated rate) of failures per condition, of the log failure-rate
+   ratios and of each metric's condition means, with 95 % CIs from a bootstrap over
+   subjects.
 3. A 5x larger study (60 subjects) on the local executor and on Ray with the same CPUs:
    wall times and Ray's speed-up over local.
 

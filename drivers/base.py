@@ -537,7 +537,7 @@ class HapticDevice(abc.ABC):
             if sample is None:
                 raise DeviceTimeoutError(f"{self.backend}: no sample within {wait:.3f} s")
             values = (*sample.position, *sample.velocity, sample.timestamp)
-            if not all(math.isfinite(v) for v in values):
+            if not all(map(math.isfinite, values)):
                 self._stats.protocol_errors += 1
                 raise ProtocolError(f"{self.backend}: non-finite sample {sample!r} dropped")
             ts = max(sample.timestamp, self._last_ts)
@@ -559,11 +559,11 @@ class HapticDevice(abc.ABC):
         with self._lock:
             self._require_open()
             try:
-                vec = tuple(float(c) for c in force)
+                vec = tuple(map(float, force))
             except (TypeError, ValueError) as exc:
                 self._reject()
                 raise UnsafeForceError(f"force {force!r} is not 3 numbers (N)") from exc
-            if len(vec) != 3 or not all(math.isfinite(c) for c in vec):
+            if len(vec) != 3 or not all(map(math.isfinite, vec)):
                 self._reject()
                 raise UnsafeForceError(f"force {force!r} rejected: need 3 finite values (N)")
             if not self._connected:

@@ -1,7 +1,7 @@
 """Calibrate the simulated pilot on the paper's numbers, with condition CBF held out.
 
 ``python -m sim.calibrate`` runs two stages on the default
-study (12 subjects x 8 trials, seed 0, the paper's map, servo 25 Hz / physics 200 Hz) and
+study (12 subjects x 8 trials, seed 0, the paper's map, servo 200 Hz / physics 200 Hz) and
 prints every grid point, the point chosen and whether it is the one published in
 :mod:`sim.pilot` (exit 0) or not (exit 1):
 
@@ -9,7 +9,9 @@ prints every grid point, the point chosen and whether it is the one published in
    medians of ``v_pref`` and ``pos_noise_m`` on a grid; loss |failures - 23| (the paper's
    23 of 96).
 2. **Response to force, on condition PRF**, with the base pilot of stage 1 and its N
-   trials as the reference. ``distraction_gain``, ``distraction_tau_s`` and ``trust_loss_per_s`` on a grid; loss
+   trials as the reference. ``compliance_gain`` and ``distraction_gain`` on a grid
+   (``trust_loss_per_s`` 1 /s and ``distraction_tau_s`` 0.5 s stay at the values an
+   earlier three-axis calibration chose, at a 25 Hz servo); loss
    |failures - 25| / 5 (the paper's 25 of 96, in Poisson standard deviations) plus 1 for
    each of the paper's PRF-vs-N metric results the run misses: D_total PRF > N (Tukey p <
    0.05) and V_avg, T_trial, T_collision PRF vs N n.s.
@@ -54,13 +56,12 @@ PAPER_N_FAILURES = 23
 PAPER_PRF_FAILURES = 25
 
 BASE_GRID: dict[str, tuple[float, ...]] = {
-    "v_pref": (1.20, 1.25, 1.30),
-    "pos_noise_m": (0.070, 0.072, 0.075),
+    "v_pref": (1.25, 1.30, 1.35),
+    "pos_noise_m": (0.072, 0.075, 0.078),
 }
 FORCE_GRID: dict[str, tuple[float, ...]] = {
+    "compliance_gain": (0.0, 0.5, 1.0),
     "distraction_gain": (1.0, 1.5, 2.0),
-    "distraction_tau_s": (0.5, 1.0),
-    "trust_loss_per_s": (1.0, 2.0, 4.0),
 }
 
 

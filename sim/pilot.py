@@ -44,7 +44,7 @@ literature or the paper):
   1.5 m/s, so planned braking is feasible but late by the reaction delay.
 - ``ttc_s`` N(0.9, 0.15) s: time-to-contact kept to the wall ahead (Lee 1976 tau;
   braking onset at tau ~ 1 s in driving).
-- ``pos_noise_m`` lognormal, median *calibrated* 0.072 m, sigma 0.25, ``noise_tau_s``
+- ``pos_noise_m`` lognormal, median *calibrated* 0.078 m, sigma 0.25, ``noise_tau_s``
   1.0 s: slowly drifting error of the perceived position in a 2 m hallway (prior: ~4 % of
   the hallway width, a Weber fraction for visual distance, Cutting & Vishton 1995);
   tripled when the motion direction is outside the camera's 90 deg field of view (flying
@@ -92,6 +92,16 @@ no force (condition N) none of them acts, so condition N is the base pilot uncha
   steady load). Voluntary responses to a force perturbation start 100-150 ms after its
   onset (Lee & Tatton 1975, Can J Neurol Sci 2:285; Pruszynski & Scott 2012). Not
   calibrated.
+- **Compliance with a trusted cue** (``compliance_gain``, *calibrated*): the same
+  voluntary response, after the same reaction time and build-up, goes *with* the cue as
+  far as the pilot trusts the device: ``F_vol -> (g_y trust - g_c (1 - trust)) cue(t -
+  0.15 s)``. An operator who accepts a guidance force gives way to it, further than a
+  relaxed hand would (the "force task" of neuromuscular studies of haptic support:
+  admittance above the relaxed arm's; Abbink, Mulder & Boer 2012, Cogn Tech Work 14:19;
+  Abbink et al. 2011, IEEE T-SMC B 41:1239), and reliance on an aid follows trust in it
+  (Lee & See 2004). With g_y = 0 the hand yields only as its spring does. Added after
+  the held-out CBF prediction (15 failures against the paper's 3) was traced to a hand
+  that never gave way to a saturated cue; g_y is fitted on PRF only (stage 2).
 - **Trust and attention** (``trust_*``, ``notice_n``, ``explain_horizon_s``,
   ``distraction_*``): at every visual update a cue of at least ``notice_n`` = 0.25 N (a
   Weber fraction of ~10 % of the 2-3 N the hand exerts; Jones 1989, Perception 18:681) is
@@ -112,7 +122,7 @@ no force (condition N) none of them acts, so condition N is the base pilot uncha
   IEEE Trans Haptics 1:121).
 
 Calibration (``python -m sim.calibrate``: 12 subjects x 8 trials, seed 0, the paper's
-map, servo 25 Hz / physics 200 Hz, the study's default rates; CBF is never run). Which
+map, servo 200 Hz / physics 200 Hz, the study's default rates; CBF is never run). Which
 condition informed which parameter (a tie in loss goes to the point nearest the grid's
 centre, the middle of the prior ranges):
 
@@ -120,39 +130,41 @@ centre, the middle of the prior ranges):
   ``pos_noise_m`` on a grid, loss |failures - 23| (the paper's 23 of 96). With no force,
   nothing of the force response acts. N failures of 96 | mean T_trial of successes (s)::
 
-      v_pref | pos_noise_m   0.070       0.072       0.075
-      1.20                   19 | 33.6   20 | 33.9   23 | 34.1
-      1.25                   22 | 33.3   23 | 33.0   24 | 33.2
-      1.30                   22 | 32.9   24 | 32.8   27 | 32.8
+      v_pref | pos_noise_m   0.072       0.075       0.078
+      1.25                   16 | 33.1   17 | 33.2   24 | 33.1
+      1.30                   20 | 32.5   25 | 32.5   27 | 33.0
+      1.35                   27 | 32.2   27 | 32.1   29 | 32.5
 
-  Chosen: v_pref 1.25 m/s, pos_noise 0.072 m (23 failures; 1.20 / 0.075 ties and is off
-  the centre). Speed and noise trade off along a ridge that one count cannot resolve.
-  (At the earlier 50 Hz physics the same grid centred on 1.35 / 0.072; a first version
-  with a 0.5 m minimum aim distance crashed 36/96 at 1.45 / 0.08, the 1.0 m minimum, Land
-  & Horwood's far point, brought that to 28.) T_trial hardly moves with v_pref (corners
-  and targets cap the speed) and was not tuned. The crashes come mostly from noisy
-  perception while flying sideways or backwards along the east lane, and from overshoot
-  at the corners.
+  Chosen: v_pref 1.25 m/s, pos_noise 0.078 m (24 failures, the only point within 1).
+  Speed and noise trade off along a ridge that one count cannot resolve, and neighbours
+  differ by up to 7 (the Poisson s.d. of 23 is 4.8). (With a 25 Hz servo the same count
+  came at 1.25 / 0.072: N crashes more at 25 Hz; at the earlier 50 Hz
+  physics the grid centred on 1.35 / 0.072; a first version with a 0.5 m minimum aim
+  distance crashed 36/96 at 1.45 / 0.08, the 1.0 m minimum, Land & Horwood's far point,
+  brought that to 28.) T_trial hardly moves with v_pref (corners and targets cap the
+  speed) and was not tuned. The crashes come mostly from noisy perception while flying
+  sideways or backwards along the east lane, and from overshoot at the corners.
 - **Stage 2, condition PRF (against stage 1's N trials) -> the response to force.**
-  ``distraction_gain`` x ``distraction_tau_s`` x ``trust_loss_per_s`` on a grid; loss
+  ``compliance_gain`` x ``distraction_gain`` on a grid (``trust_loss_per_s`` 1 /s and
+  ``distraction_tau_s`` 0.5 s stay where an earlier three-axis grid put them, at a 25 Hz
+  servo, before compliance existed; larger trust losses always crashed PRF more); loss
   |failures - 25| / 5 (the paper's 25 of 96, in Poisson s.d.) + 1 for each PRF-vs-N
   result of the paper the run misses (D_total PRF > N significant; V_avg, T_trial and
   T_collision n.s.). PRF failures of 96, D_total PRF - N (m), loss::
 
-      gain tau | trust loss 1/s:  1.0               2.0               4.0
-      1.0  0.5                    21 -0.56 m 2.8    22 +0.28 m 2.6    27 +1.88 m 2.4
-      1.0  1.0                    25 -0.41 m 1.0    26 +0.61 m 2.2    33 +0.97 m 3.6
-      1.5  0.5                    25 +0.24 m 1.0    30 +0.19 m 3.0    35 +1.31 m 5.0
-      1.5  1.0                    29 +0.44 m 1.8    36 +1.25 m 4.2    42 +1.95 m 6.4
-      2.0  0.5                    26 +0.46 m 1.2    35 +2.00 m 4.0    37 +1.35 m 4.4
-      2.0  1.0                    29 +1.10 m 3.8    40 +2.02 m 6.0    49 +1.86 m 7.8
+      compliance | distraction gain:  1.0             1.5             2.0
+      0.0                             28 +0.03 m 1.6  29 +0.38 m 1.8  30 +1.03 m 4.0
+      0.5                             28 +0.10 m 1.6  31 +0.31 m 2.2  34 +0.90 m 3.8
+      1.0                             26 +0.14 m 1.2  31 +0.44 m 2.2  39 +0.41 m 3.8
 
-  Chosen: distraction gain 1.5, tau 0.5 s, trust loss 1 /s (25 failures; D_total +0.24 m,
-  n.s., the one miss; 1.0 / 1.0 / 1.0 ties and is further off the centre). No grid point
-  gives the paper's pair of PRF about as safe as N *and* travelling significantly
-  further: in this model the extra distance comes with the extra noise, and with it extra
-  crashes, and (at these rates) a lower V_avg (the points with D_total significant, e.g.
-  2.0 / 0.5 / 2.0: +2.0 m, p 0.004, fail 35 times, with V_avg and T_trial significant).
+  Chosen: compliance 1.0, distraction gain 1.0 (26 failures; D_total +0.14 m, n.s., the
+  one miss), on the grid's edge in both. No grid point gives the paper's pair of PRF
+  about as safe as N *and* travelling significantly further: in this model the extra
+  distance comes with the extra noise of distraction, and with it extra crashes and a
+  longer T_trial (the two points with D_total significant, +0.9-1.0 m, p 0.04-0.05, fail
+  30 and 34 times and miss T_trial and T_collision). (At a 25 Hz servo, before
+  compliance, the chosen point was distraction 1.5, tau 0.5 s, trust loss 1 /s: 25
+  failures, D_total +0.24 m, n.s.)
 
 Drawing other subjects moves every count a lot: with the base pilot and a plain-spring
 hand (at the earlier 50 Hz physics), N gave 22, 15 and 6 failures with seeds 0, 1 and 2, more than the Poisson noise
@@ -216,6 +228,7 @@ class ForceResponse:
     cocontraction_relax_s: float = 1.0
     expectation_tau_s: float = 1.0
     correction_gain: float = 1.0
+    compliance_gain: float = 1.0
     correction_delay_s: float = 0.15
     correction_build_s: float = 0.2
     trust_initial: float = 1.0
@@ -223,7 +236,7 @@ class ForceResponse:
     trust_gain_per_s: float = 0.5
     notice_n: float = 0.25
     explain_horizon_s: float = 3.0
-    distraction_gain: float = 1.5
+    distraction_gain: float = 1.0
     distraction_tau_s: float = 0.5
 
     def __post_init__(self) -> None:
@@ -231,8 +244,8 @@ class ForceResponse:
             v = getattr(self, f.name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"ForceResponse.{f.name}: must be a finite number >= 0, got {v!r}")
-        if self.trust_initial > 1.0 or self.correction_gain > 1.5:
-            raise ValueError("ForceResponse: trust_initial must be <= 1 and correction_gain <= 1.5")
+        if self.trust_initial > 1.0 or self.correction_gain > 1.5 or self.compliance_gain > 1.5:
+            raise ValueError("ForceResponse: trust_initial must be <= 1, correction_gain and compliance_gain <= 1.5")
         for name in ("cocontraction_ref_n", "cocontraction_rise_s", "cocontraction_relax_s", "expectation_tau_s",
                      "correction_build_s", "distraction_tau_s"):  # fmt: skip
             if getattr(self, name) <= 0.0:
@@ -256,7 +269,7 @@ class PilotParams:
     reaction_s: float = 0.25  # s
     lookahead_s: float = 1.0  # s
     ttc_s: float = 0.9  # s
-    pos_noise_m: float = 0.072  # m
+    pos_noise_m: float = 0.078  # m
     noise_tau_s: float = 1.0  # s
     vel_noise: float = 0.1  # fraction of speed
     motor_noise: float = 0.08  # fraction of the command
@@ -276,6 +289,7 @@ class PilotParams:
     cocontraction_relax_s: float = _FR.cocontraction_relax_s  # s
     expectation_tau_s: float = _FR.expectation_tau_s  # s: the force the hand has come to expect (a running mean)
     correction_gain: float = _FR.correction_gain  # 1: fraction of a distrusted cue the pilot pushes back against
+    compliance_gain: float = _FR.compliance_gain  # 1: fraction of a trusted cue the pilot moves along with
     correction_delay_s: float = _FR.correction_delay_s  # s
     correction_build_s: float = _FR.correction_build_s  # s
     trust_initial: float = _FR.trust_initial  # 1
@@ -305,7 +319,7 @@ class Population:
     a_lat: tuple[float, float] = (1.1, 0.25)
     a_dec: tuple[float, float] = (1.5, 0.2)
     hand_k: tuple[float, float] = (120.0, 0.25)
-    pos_noise_m: tuple[float, float] = (0.072, 0.25)
+    pos_noise_m: tuple[float, float] = (0.078, 0.25)
     lapse_rate_per_min: tuple[float, float] = (2.0, 0.7)
     reaction_s: tuple[float, float, float, float] = (0.25, 0.04, 0.15, 0.40)
     lookahead_s: tuple[float, float, float, float] = (1.0, 0.15, 0.6, 1.5)
@@ -592,6 +606,7 @@ class Pilot:
         self._noise_decay = math.exp(-self.update_period / params.noise_tau_s)
         self._noise_gain = math.sqrt(1.0 - self._noise_decay**2)
         self.wall_reflex_gain = 1.5  # m/s of sideways command at zero perceived clearance
+        self._hand_damping = 2.0 * params.hand_zeta * math.sqrt(params.hand_k * self.device_mass(params))
         self.reset()
 
     @staticmethod
@@ -602,8 +617,7 @@ class Pilot:
     @property
     def hand_damping(self) -> float:
         """c_h = 2 zeta sqrt(k_h m) (N s/m)."""
-        p = self.params
-        return 2.0 * p.hand_zeta * math.sqrt(p.hand_k * self.device_mass(p))
+        return self._hand_damping
 
     def reset(self) -> None:
         """Start of a trial."""
@@ -775,7 +789,8 @@ class Pilot:
     # -- the Operator protocol
     def respond_to_force(self, state: StylusState) -> None:
         """Feel the cue (the rendered force less the springs the pilot knows) and update the
-        co-contraction and the correction (exact first-order steps: the same at any rate)."""
+        co-contraction and the voluntary response, which yields to a trusted cue and pushes
+        back against a distrusted one (exact first-order steps: the same at any rate)."""
         p = self.params
         t = state.t
         dt = 0.0 if self.last_t is None else max(t - self.last_t, 0.0)
@@ -802,13 +817,15 @@ class Pilot:
         self.expected = (ex + self._a_expect * (cx - ex), ez + self._a_expect * (cz - ez))
         goal = p.cocontraction_gain * min(surprise / p.cocontraction_ref_n, 1.0)
         self.stiffening += (self._a_rise if goal > self.stiffening else self._a_relax) * (goal - self.stiffening)
-        # correction: push back against the cue felt correction_delay_s ago, as far as distrusted
+        # the voluntary response to the cue felt correction_delay_s ago: along it as far as
+        # trusted (compliance), against it as far as distrusted (correction)
         cues = self.cues
         then = t - p.correction_delay_s + 1e-9
         while len(cues) > 1 and cues[1][0] <= then:
             cues.popleft()
         first = cues[0]
-        gain = -p.correction_gain * (1.0 - self.trust) if first[0] <= then else 0.0
+        trust = self.trust
+        gain = p.compliance_gain * trust - p.correction_gain * (1.0 - trust) if first[0] <= then else 0.0
         fx, fz = self.correction
         a = self._a_build
         self.correction = (fx + a * (gain * first[1] - fx), fz + a * (gain * first[2] - fz))
@@ -832,11 +849,15 @@ class Pilot:
             self._decide(self.next_update)
             self.next_update += self.update_period
             guard += 1
-        k = self.hand_stiffness
-        c = self.hand_damping * math.sqrt(1.0 + self.stiffening)  # the damping ratio is kept
+        k_hand = self.params.hand_k
+        c_hand = self._hand_damping
+        k = k_hand * (1.0 + self.stiffening)  # self.hand_stiffness
+        c = c_hand * math.sqrt(1.0 + self.stiffening)  # the damping ratio is kept
         x, y, z = state.position
         vx, vy, vz = state.velocity
-        fx = k * (float(self.intent[0]) - x) - c * vx + self.correction[0]
-        fz = k * (float(self.intent[1]) - z) - c * vz + self.correction[1]
-        fy = self.params.hand_k * (self.plane_height - y) - self.hand_damping * vy
+        intent = self.intent
+        correction = self.correction
+        fx = k * (float(intent[0]) - x) - c * vx + correction[0]
+        fz = k * (float(intent[1]) - z) - c * vz + correction[1]
+        fy = k_hand * (self.plane_height - y) - c_hand * vy
         return HandAction(force=(fx, fy, fz))

@@ -6,7 +6,7 @@ counterbalanced order (Williams Latin square); a trial starts at the first non-z
 velocity command and ends over the last target or at a crash (``max_trial_s`` bounds it:
 outcome "timeout", not a failure).
 
-One trial in lockstep (the control law at ``servo_hz``: 25 Hz by default, the rate the
+One trial in lockstep (the control law at ``servo_hz``: 200 Hz by default, the rate the
 pilot model was calibrated at; the service runs 1 kHz)::
 
     SimDevice.read()        -> the pilot's hand acts, the stylus integrates one period
@@ -20,13 +20,24 @@ sub-stepped with the force and setpoint held between servo ticks: the hand-stylu
 mass-spring-damper is unstable under semi-implicit Euler at 25 Hz. The pilot decides at
 its own fixed 25 Hz and draws its noise on that clock, so a trial's random stream is the
 same at every servo rate and rates can be compared trial by trial
-(``benchmarks/bench_study.py``, the full study). At 25 Hz / 50 Hz, the rates of an
-earlier calibration, D_total and T_trial were 1-3 % shorter than at 1 kHz in every
-condition, CIs excluding 0: the hand-stylus spring integrated at 50 Hz. At 25 Hz / 200 Hz
-against 1 kHz, 267 of 288 trials end the same way, but 6 of 18 differences (failures,
-log rate ratios, condition means; 95 % CIs from a bootstrap over subjects) exclude 0,
-among them N's failures (1 kHz - 25 Hz: -5, CI -10..-1): the servo rate still matters,
-and 1 kHz is the faithful rate (see the README's study section).
+(``benchmarks/bench_study.py``, the full study). Against 1 kHz, the faithful rate (the
+service's and the Touch's servo rate), with the same pilots (base pilot v_pref 1.25,
+noise 0.072, compliance 0):
+
+- 25 Hz / 50 Hz (an earlier default): D_total and T_trial 1-3 % shorter in every
+  condition, CIs excluding 0: the hand-stylus spring integrated at 50 Hz.
+- 25 Hz / 200 Hz: 267 of 288 trials end the same way; 6 of 18 differences (failures,
+  log rate ratios, condition means; 95 % CIs from a bootstrap over subjects) exclude 0,
+  among them N's failures (1 kHz - 25 Hz: -5, CI -10..-1): N crashes more at 25 Hz
+  (its 40 ms setpoint hold, most likely).
+- 100 Hz / 200 Hz: 282 of 288 the same; 6 of 18 exclude 0 (all small: D_total 0.1-0.2 m,
+  T_trial CBF -0.4 s), and one finding's verdict flips (T_collision, p 0.05 either side).
+- 200 Hz / 200 Hz: 281 of 288 the same; every finding judged the same as at 1 kHz; 4 of
+  18 differences exclude 0, all small (D_total N +0.18 m of ~36 m, T_trial CBF -0.37 s of ~33 s,
+  V_avg +0.003-0.006 m/s); the failure differences' CIs contain 0.
+
+So the default is 200 Hz / 200 Hz, where the model was calibrated (see the README's study
+section).
 
 Trials run in parallel through a pluggable :class:`TrialExecutor`: local processes by
 default (:class:`LocalExecutor`), :class:`SerialExecutor`, or :class:`RayExecutor`
@@ -84,10 +95,10 @@ CONDITION_CODES = {c: i for i, c in enumerate(Condition)}
 MIN_PHYSICS_HZ = 100.0
 
 #: The rates the pilot model was calibrated at (``sim/calibrate.py``), the study's default:
-#: servo 25 Hz, physics 200 Hz. ``benchmarks/bench_study.py`` runs the full study at these
-#: and at the service's 1 kHz side by side (see the module docstring: 200 Hz physics
-#: removed the 50 Hz bias of D_total and T_trial; the 25 Hz servo still moves N's failures).
-CALIBRATED_SERVO_HZ = 25.0
+#: servo 200 Hz, physics 200 Hz. ``benchmarks/bench_study.py`` runs the full study at these
+#: and at the service's 1 kHz side by side (see the module docstring: at 200 Hz every
+#: finding is judged as at 1 kHz; a 25 Hz servo moved N's failures).
+CALIBRATED_SERVO_HZ = 200.0
 CALIBRATED_PHYSICS_HZ = 200.0
 
 

@@ -8,6 +8,7 @@ from dataclasses import replace
 import pytest
 
 from sim.calibrate import (
+    BASE_GRID,
     FORCE_GRID,
     calibrate_base,
     calibrate_force,
@@ -95,10 +96,11 @@ def test_the_calibration_script_reproduces_the_published_parameters() -> None:
     print("\n".join(lines))
     assert base == published_base()
     assert force == published_force()
-    assert len(base_points) == 5 and len(force_points) == 1 + sum(
-        (FORCE_GRID[k].index(v) > 0) + (FORCE_GRID[k].index(v) < len(FORCE_GRID[k]) - 1)
-        for k, v in published_force().items()
-    )
+    def neighbours(grid: dict[str, tuple[float, ...]], published: dict[str, float]) -> int:
+        return sum((grid[k].index(v) > 0) + (grid[k].index(v) < len(grid[k]) - 1) for k, v in published.items())
+
+    assert len(base_points) == 1 + neighbours(BASE_GRID, published_base())
+    assert len(force_points) == 1 + neighbours(FORCE_GRID, published_force())
     # the published point's own numbers: near the paper's 23 (N) and 25 (PRF) failures
     assert base_points[0].values == published_base() and base_points[0].loss <= 2.0
     assert force_points[0].summary.startswith("PRF failures ")

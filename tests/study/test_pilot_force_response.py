@@ -60,8 +60,8 @@ def test_cocontraction_stiffens_the_hand_on_unexpected_force_and_relaxes_as_it_b
 
 def test_correction_pushes_back_after_the_reaction_time_as_far_as_the_cue_is_distrusted(hallway) -> None:  # type: ignore[no-untyped-def]
     for trust, expected in ((0.0, 1.0), (0.5, 0.5), (1.0, 0.0)):
-        pilot = make_pilot(hallway, cocontraction_gain=0.0, correction_gain=1.0, trust_initial=trust,
-                           correction_delay_s=0.15, correction_build_s=0.2)  # fmt: skip
+        pilot = make_pilot(hallway, cocontraction_gain=0.0, correction_gain=1.0, compliance_gain=0.0,
+                           trust_initial=trust, correction_delay_s=0.15, correction_build_s=0.2)  # fmt: skip
         feel(pilot, 0.0, 1.0)  # a 1 N cue from t = 0, held
         history = {}
         for i in range(1, 1001):
@@ -73,7 +73,7 @@ def test_correction_pushes_back_after_the_reaction_time_as_far_as_the_cue_is_dis
         assert history[350] == pytest.approx(-expected * (1.0 - math.exp(-0.2 / 0.2)), abs=0.006)
         assert history[1000] == pytest.approx(-expected * (1.0 - math.exp(-0.85 / 0.2)), abs=0.006)
     # the correction is a force the hand adds: with trust 0 it comes to cancel the cue
-    pilot = make_pilot(hallway, cocontraction_gain=0.0, correction_gain=1.0, trust_initial=0.0)
+    pilot = make_pilot(hallway, cocontraction_gain=0.0, correction_gain=1.0, compliance_gain=0.0, trust_initial=0.0)
     feel(pilot, 0.0, 0.0)
     for i in range(1, 3001):
         feel(pilot, i * 0.001, 1.0)
@@ -82,6 +82,32 @@ def test_correction_pushes_back_after_the_reaction_time_as_far_as_the_cue_is_dis
     # at rest at the centre: the hand's spring towards the intent, plus the correction
     k = pilot.hand_stiffness
     assert action.force[0] == pytest.approx(k * float(pilot.intent[0]) + float(pilot.correction[0]), rel=1e-9)
+
+
+def test_compliance_moves_with_a_trusted_cue_after_the_reaction_time(hallway) -> None:  # type: ignore[no-untyped-def]
+    # the voluntary response is (compliance_gain trust - correction_gain (1 - trust)) x the
+    # cue of 0.15 s ago, built up with tau 0.2 s; trust is held fixed here (no visual updates)
+    cases = ((1.0, 0.8, 1.0, 0.8), (1.0, 0.8, 0.5, 0.4 - 0.5), (0.0, 1.0, 0.0, -1.0), (1.0, 1.0, 0.5, 0.0))
+    for trust, compliance, expected_trust, gain in cases:
+        pilot = make_pilot(hallway, cocontraction_gain=0.0, correction_gain=1.0, compliance_gain=compliance,
+                           trust_initial=trust)  # fmt: skip
+        pilot.trust = expected_trust
+        feel(pilot, 0.0, 0.0, 2.0)  # a 2 N cue along device z from t = 0, held
+        history = {}
+        for i in range(1, 1001):
+            feel(pilot, i * 0.001, 0.0, 2.0)
+            history[i] = float(pilot.correction[1])
+        assert history[149] == 0.0  # nothing before the reaction time
+        assert history[1000] == pytest.approx(2.0 * gain * (1.0 - math.exp(-0.85 / 0.2)), abs=0.01)
+        assert pilot.correction[0] == 0.0  # only along the cue
+    # a fully trusted cue, followed in full (compliance 1): the hand adds the cue again
+    pilot = make_pilot(hallway, cocontraction_gain=0.0, compliance_gain=1.0, trust_initial=1.0)
+    feel(pilot, 0.0, 0.0, 1.0)
+    for i in range(1, 3001):
+        feel(pilot, i * 0.001, 0.0, 1.0)
+    assert pilot.correction[1] == pytest.approx(1.0, abs=1e-4)
+    with pytest.raises(ValueError, match="compliance_gain"):
+        ForceResponse(compliance_gain=2.0)
 
 
 def judge(pilot: Pilot, cue: tuple[float, float], velocity: tuple[float, float], clearance: float) -> None:
