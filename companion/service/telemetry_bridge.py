@@ -46,7 +46,8 @@ class ServiceTelemetry:
     def _log_map_once(self, service: Service) -> None:
         if not self._map_logged:
             self._map_logged = True
-            self.hub.log_map(service.map, service.controller.filter.names, service.controller.filter.radius_m)
+            f = service.controller.filter
+            self.hub.log_map(service.map, f.names, f.radius_m, f.params.rectangle_barrier)
 
     def publish_tick(self, record: TickRecord, service: Service) -> None:
         """One tick of the servo thread (decimated by the hub)."""

@@ -305,9 +305,14 @@ class RerunWriter:
             rec.log(path, rr.SeriesLines(names=names), static=True)
 
     # ----------------------------------------------------------------------- map
-    def log_map(self, m: Map, names: Sequence[str] = (), vehicle_radius_m: float | None = None) -> None:
+    def log_map(
+        self, m: Map, names: Sequence[str] = (), vehicle_radius_m: float | None = None,
+        rectangle_barrier: str = "super_ellipse",
+    ) -> None:
         """Static map geometry (true outlines and barrier zero sets), barrier names by id
-        (``CBFFilter.names``) and a blueprint whose top view frames the map."""
+        (``CBFFilter.names``) and a blueprint whose top view frames the map.
+        ``rectangle_barrier``: the boxes' barrier form (``CBFParams.rectangle_barrier``),
+        whose zero set is drawn."""
         rr, rec = self._rr, self.rec
         r = float(vehicle_radius_m if vehicle_radius_m is not None else m.vehicle_radius_m)
         z = -float(m.altitude_m)
@@ -346,7 +351,7 @@ class RerunWriter:
         for j, rect in enumerate(m.rectangles):
             rects.append(_box_strip(rect.center, rect.size, rect.yaw, z))
             if not many:
-                outlines[next_id + j] = _superellipse_strip(rect.center, rect.size, rect.yaw, r, z)
+                outlines[next_id + j] = _box_zero_set_strip(rect.center, rect.size, rect.yaw, r, z, rectangle_barrier)
         next_id += len(m.rectangles)
         circles = []
         for j, c in enumerate(m.circles):
@@ -557,14 +562,15 @@ def _circle_strip(center: tuple[float, float], radius: float, z: float, k: int =
     return np.column_stack((center[0] + radius * np.cos(a), center[1] + radius * np.sin(a), np.full(k + 1, z)))
 
 
-def _superellipse_strip(
-    center: tuple[float, float], size: tuple[float, float], yaw: float, r: float, z: float, rays: int = 120
+def _box_zero_set_strip(
+    center: tuple[float, float], size: tuple[float, float], yaw: float, r: float, z: float, form: str,
+    rays: int = 120,
 ) -> np.ndarray:
-    """Zero level set of the filter's default rectangle barrier (the super-ellipse) at
-    height ``z``, as ``haptic-cbf maps show`` draws it."""
+    """Zero level set of a rectangle's barrier (``form``: "super_ellipse", the default, or
+    "distance") at height ``z`` (``haptic-cbf maps show`` draws the default form)."""
     from companion.barriers import rectangle_zero_set
 
-    points = rectangle_zero_set(center, size, yaw, r, rays)
+    points = rectangle_zero_set(center, size, yaw, r, rays, form=form)
     return np.column_stack((points, np.full(len(points), z)))
 
 
@@ -643,7 +649,7 @@ def _child_main() -> int:
             elif msg[0] == "events":
                 writer.write_events(msg[1])
             elif msg[0] == "map":
-                writer.log_map(msg[1], msg[2], msg[3])
+                writer.log_map(msg[1], msg[2], msg[3], msg[4])
             elif msg[0] == "scan":
                 writer.write_scan(msg[1], msg[2], msg[3], msg[4])
         except Exception:
@@ -779,7 +785,7 @@ class TelemetryHub:
         self._sent_rows = 0
         self._closed = False
         self._lock = threading.Lock()
-        self._pending_map: tuple[str, Map, list[str], float | None] | None = None
+        self._pending_map: tuple[str, Map, list[str], float | None, str] | None = None
         self._pending_scan: tuple[str, float, np.ndarray, np.ndarray, int] | None = None
         self.scans_logged = 0  #: range scans handed to the writer
         log_path = flight_log if flight_log is not None else (expand_path(cfg.flight_log) if cfg.flight_log else None)
@@ -904,13 +910,17 @@ class TelemetryHub:
         return self._flight_log.path if self._flight_log is not None else None
 
     # ------------------------------------------------------- start-up, shut-down
-    def log_map(self, m: Map, names: Sequence[str] = (), vehicle_radius_m: float | None = None) -> None:
-        """Log the map (static) and barrier names by id (``CBFFilter.names``). Start-up only."""
+    def log_map(
+        self, m: Map, names: Sequence[str] = (), vehicle_radius_m: float | None = None,
+        rectangle_barrier: str = "super_ellipse",
+    ) -> None:
+        """Log the map (static) and barrier names by id (``CBFFilter.names``), with the
+        boxes' barrier form (``CBFParams.rectangle_barrier``). Start-up only."""
         if self._process is None:
             return
         light = replace(m, _cache={})  # the geometry cache is rebuilt where needed
         with self._lock:
-            self._pending_map = ("map", light, list(names), vehicle_radius_m)
+            self._pending_map = ("map", light, list(names), vehicle_radius_m, rectangle_barrier)
 
     def log_scan(self, t: float, returns: np.ndarray, discs: np.ndarray, virtual: int) -> None:
         """The latest range scan for the map view (map frame, m; ``t`` monotonic s): its returns

@@ -181,3 +181,38 @@ def test_a_range_scan_is_drawn_on_the_map_view(tmp_path: Path) -> None:
     assert len(strips[-1]) == 2  # the two real discs
     _, unknown = content.column("/world/scan/unknown", "LineStrips3D:strips")
     assert len(unknown[-1]) == 1
+
+
+def test_the_drawn_box_zero_set_follows_the_configured_barrier(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """With ``rectangle_barrier = "distance"`` the map shows that barrier's zero set (the box
+    grown by r, corners rounded), not the paper's super-ellipse."""
+    from companion.barriers import rectangle_zero_set
+    from companion.maps import load_map
+    from companion.params import CBFParams, CoreParams
+    from companion.telemetry.hub import RerunWriter
+
+    m = load_map("long_box")
+    box = m.rectangles[0]
+    r = m.vehicle_radius_m
+    drawn = {}
+    for form in ("super_ellipse", "distance"):
+        names = CBFFilter(m, CoreParams(cbf=CBFParams(rectangle_barrier=form))).names
+        writer = RerunWriter(TelemetryConfig(save=str(tmp_path / f"{form}.rrd")))
+        try:
+            writer.log_map(m, names, rectangle_barrier=form)
+            strips = list(writer._outlines.values())
+        finally:
+            writer.close(2.0)
+        assert len(strips) == len(names) == 5  # 4 boundary walls + the box
+        drawn[form] = strips[-1]
+        want = rectangle_zero_set(box.center, box.size, box.yaw, r, 120, form=form)
+        assert np.allclose(drawn[form][:, :2], want)
+    # the end of the box, on its axis: both reach the grown face (b = 0 in the middle of a side)
+    south = box.center[0] - box.size[0] / 2 - r
+    for form in drawn:
+        assert drawn[form][:, 0].min() == pytest.approx(south, abs=0.01)
+    # towards a corner they part: the super-ellipse cuts inside the rounded corner
+    corner = np.array((box.center[0] - box.size[0] / 2, box.center[1] - box.size[1] / 2))
+    gap = {f: np.min(np.hypot(*(drawn[f][:, :2] - corner).T)) for f in drawn}
+    assert gap["distance"] == pytest.approx(r, abs=0.01)
+    assert gap["super_ellipse"] < r - 0.01
