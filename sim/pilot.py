@@ -849,9 +849,8 @@ class Pilot:
             self._decide(self.next_update)
             self.next_update += self.update_period
             guard += 1
-        k_hand = self.params.hand_k
         c_hand = self._hand_damping
-        k = k_hand * (1.0 + self.stiffening)  # self.hand_stiffness
+        k = self.hand_stiffness
         c = c_hand * math.sqrt(1.0 + self.stiffening)  # the damping ratio is kept
         x, y, z = state.position
         vx, vy, vz = state.velocity
@@ -859,5 +858,5 @@ class Pilot:
         correction = self.correction
         fx = k * (float(intent[0]) - x) - c * vx + correction[0]
         fz = k * (float(intent[1]) - z) - c * vz + correction[1]
-        fy = k_hand * (self.plane_height - y) - c_hand * vy
+        fy = self.params.hand_k * (self.plane_height - y) - c_hand * vy
         return HandAction(force=(fx, fy, fz))

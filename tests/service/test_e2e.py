@@ -97,6 +97,8 @@ def test_filter_mode_stops_head_on_at_the_end_of_a_long_box(tmp_path) -> None:  
     does brake; what it misses is an approach that is already fast, see
     tests/core/test_barriers.py.)"""
     flight = _push_at_the_box_end(tmp_path, "distance")
+    print(f"emulator long box, distance barrier: min clearance {flight.column('clearance').min():.3f} m, "
+          f"furthest north {flight.column('north').max():.2f} m")
     assert flight.report is not None and flight.report.exit_code == 0
     assert flight.column("north").max() > 6.5  # it flew up to the box (grown face at 7.75 m)
     assert flight.column("clearance").min() > 0.0

@@ -392,12 +392,10 @@ def test_a_head_on_push_at_a_long_box_stays_clear(autopilot: str, run_dir) -> No
     pts = np.array([true_map.to_map(n, e) for n, e in pushed[:, 1:3]])
     clearance = np.array([m.clearance(p) for p in pts]) - m.vehicle_radius_m
     box = m.rectangles[0]
-    to_box = np.array([box.center[0] - box.size[0] / 2 - m.vehicle_radius_m, box.center[1]])  # the grown face's middle
-    first_near = next((i for i, c in enumerate(clearance) if c < 0.6), len(pts) - 1)
+    face_north = box.center[0] - box.size[0] / 2 - m.vehicle_radius_m  # the grown box's south face
     print(f"{autopilot} long box, distance barrier: min truth clearance {clearance.min():.3f} m over {len(pts)} "
-          f"fixes; first within 0.6 m at {np.round(pts[first_near], 2)} (the grown face's middle "
-          f"{np.round(to_box, 2)}), furthest north {pts[:, 0].max():.2f} m, east {pts[:, 1].min():.2f}.."
-          f"{pts[:, 1].max():.2f} m")  # fmt: skip
+          f"fixes; furthest north {pts[:, 0].max():.2f} m (grown face {face_north:.2f} m), east "
+          f"{pts[:, 1].min():.2f}..{pts[:, 1].max():.2f} m")  # fmt: skip
     assert clearance.min() < 0.6  # it flew up to the box
     assert clearance.min() > 0.0
 

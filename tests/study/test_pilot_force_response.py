@@ -87,11 +87,11 @@ def test_correction_pushes_back_after_the_reaction_time_as_far_as_the_cue_is_dis
 def test_compliance_moves_with_a_trusted_cue_after_the_reaction_time(hallway) -> None:  # type: ignore[no-untyped-def]
     # the voluntary response is (compliance_gain trust - correction_gain (1 - trust)) x the
     # cue of 0.15 s ago, built up with tau 0.2 s; trust is held fixed here (no visual updates)
-    cases = ((1.0, 0.8, 1.0, 0.8), (1.0, 0.8, 0.5, 0.4 - 0.5), (0.0, 1.0, 0.0, -1.0), (1.0, 1.0, 0.5, 0.0))
-    for trust, compliance, expected_trust, gain in cases:
+    # (trust, compliance_gain, the net gain: compliance trust - (1 - trust))
+    cases = ((1.0, 0.8, 0.8), (0.5, 0.8, 0.4 - 0.5), (0.0, 1.0, -1.0), (0.5, 1.0, 0.0))
+    for trust, compliance, gain in cases:
         pilot = make_pilot(hallway, cocontraction_gain=0.0, correction_gain=1.0, compliance_gain=compliance,
                            trust_initial=trust)  # fmt: skip
-        pilot.trust = expected_trust
         feel(pilot, 0.0, 0.0, 2.0)  # a 2 N cue along device z from t = 0, held
         history = {}
         for i in range(1, 1001):
