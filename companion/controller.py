@@ -32,10 +32,10 @@ from companion.maps import Map
 from companion.params import CoreParams
 from companion.passivity import PortPassivity, coupling_force, latency_gain
 from companion.teleop import (
+    force_world_to_device,
     reference_acceleration,
     safe_velocity,
     stylus_to_velocity,
-    world_force_to_device,
     yaw_rate_command,
 )
 from companion.vehicle_model import VelocityResponse
@@ -183,9 +183,11 @@ class TeleopController:
                 limit = p.cbf.recovery_speed_mps
                 if speed > limit:
                     setpoint = setpoint * (limit / speed)
-        force_device = world_force_to_device(force.vector, vehicle.yaw)
+        fw = force.vector
+        f_device = force_world_to_device(float(fw[0]), float(fw[1]), vehicle.yaw)
         if stylus_velocity is not None and period_s is not None:
-            force_device = self._render(force_device, stylus_velocity, period_s, applied_force, max_force_step)
+            f_device = self._render(f_device, stylus_velocity, period_s, applied_force, max_force_step)
+        force_device = np.array(f_device)
         return ControlOutput(
             velocity_setpoint=setpoint,
             yaw_rate=yaw_rate_command(ccw_pressed, cw_pressed, p.teleop),
@@ -204,22 +206,21 @@ class TeleopController:
 
     def _render(
         self,
-        force_device: np.ndarray,
+        f: tuple[float, float, float],
         velocity: tuple[float, float, float],
         period_s: float,
         applied: tuple[float, float, float] | None,
         max_step: float | None = None,
-    ) -> np.ndarray:
-        """The device-port force (N): latency scaling and coupling damper for the CBF force,
-        then the passivity controller for any force."""
+    ) -> tuple[float, float, float]:
+        """The device-port force (N, device frame) for the force law's ``f``: latency scaling
+        and coupling damper for the CBF force, then the passivity controller for any force."""
         fp = self.params.force
-        f = (float(force_device[0]), float(force_device[1]), float(force_device[2]))
         if self.condition is Condition.CBF and self.mode is not CommandMode.FILTER:
             k = latency_gain(self.cbf_stiffness, fp.coupling_damping, fp.device_latency_s, period_s)
             f = coupling_force((f[0] * k, f[1] * k, f[2] * k), velocity, fp.coupling_damping)
         if fp.passivity:
             f = self.port.step(f, velocity, period_s, applied, max_step)
-        return np.array(f)
+        return f
 
     def reset_port(self) -> None:
         """At engagement: the port starts from rest (the observer's energy is zeroed)."""

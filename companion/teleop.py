@@ -75,8 +75,10 @@ def stylus_to_velocity(stylus_device: np.ndarray, yaw: float, params: TeleopPara
     if distance <= params.dead_zone_m:
         return VelocityCommand(np.zeros(2), np.zeros(2), True)
     speed = min((distance - params.dead_zone_m) / params.gain_m_per_mps, params.max_speed)
-    body = np.array((forward, right)) * (speed / distance)
-    return VelocityCommand(body_to_world(body, yaw), body, False)
+    scale = speed / distance
+    f, r = forward * scale, right * scale
+    c, s = math.cos(yaw), math.sin(yaw)  # body_to_world, inlined (a 1 kHz path)
+    return VelocityCommand(np.array((c * f - s * r, s * f + c * r)), np.array((f, r)), False)
 
 
 def yaw_rate_command(ccw_pressed: bool, cw_pressed: bool, params: TeleopParams) -> float:
@@ -102,5 +104,11 @@ def safe_velocity(v_vehicle: np.ndarray, u_safe: np.ndarray, params: TeleopParam
 
 def world_force_to_device(force_world: np.ndarray, yaw: float) -> np.ndarray:
     """A world-frame horizontal force (N) as a device-frame force (N, x right, y up, z to operator)."""
-    f, r = world_to_body(force_world, yaw)
-    return np.array((r, 0.0, -f))
+    return np.array(force_world_to_device(float(force_world[0]), float(force_world[1]), yaw))
+
+
+def force_world_to_device(north: float, east: float, yaw: float) -> tuple[float, float, float]:
+    """:func:`world_force_to_device` on floats: (north, east) N -> (x, y, z) N, device frame."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    forward, right = c * north + s * east, -s * north + c * east
+    return (right, 0.0, -forward)

@@ -239,6 +239,8 @@ class ForceSafety:
     _quiet: int = 0
     _ramp_start: float = 0.0
     _last_time: float | None = None
+    _heating_dt: float = math.nan  #: the dt (s) ``_heating`` was computed for
+    _heating: float = 0.0
 
     @property
     def continuous_force(self) -> float:
@@ -265,7 +267,10 @@ class ForceSafety:
 
     def limit(self, derated: float | None) -> float:
         """The current saturation limit, N."""
-        lim = min(self.device_max_force, self.budget_limit())
+        return self._limit(derated, self.budget_limit())
+
+    def _limit(self, derated: float | None, budget: float) -> float:
+        lim = min(self.device_max_force, budget)
         if self.config.max_force is not None:
             lim = min(lim, self.config.max_force)
         if derated is not None:
@@ -283,10 +288,14 @@ class ForceSafety:
         """Return the force to write for a validated, finite ``command`` (N)."""
         cfg = self.config
         dt = 0.0 if self._last_time is None else min(max(now - self._last_time, 0.0), 0.1)
-        heating = 1.0 - math.exp(-dt / cfg.thermal_time_s)
-        lim = self.limit(derated)
+        if dt != self._heating_dt:  # the heating factor, once per period length
+            self._heating_dt = dt
+            self._heating = 1.0 - math.exp(-dt / cfg.thermal_time_s)
+        heating = self._heating
+        budget = self.budget_limit()
+        lim = self._limit(derated, budget)
         fc = self.continuous_force
-        budget_bound = lim < self.device_max_force and lim == self.budget_limit()
+        budget_bound = lim < self.device_max_force and lim == budget
         if heating > 0.0 and math.isfinite(fc):
             # never heat past the budget within this step, whatever its length
             hard = math.sqrt(max(0.0, self.heat + (fc * fc - self.heat) / heating))

@@ -287,8 +287,9 @@ def run_trial(spec: TrialSpec) -> TrialResult:
     with device:
         ds = device.read()
         for _ in range(max_ticks):
-            pos = np.array((vehicle.n, vehicle.e))
-            vel = np.array((vehicle.vn, vehicle.ve))
+            v_n, v_e, _, v_vn, v_ve, _ = vehicle.kinematics()
+            pos = np.array((v_n, v_e))
+            vel = np.array((v_vn, v_ve))
             out = controller.step(np.asarray(ds.position), bool(ds.buttons & 1), bool(ds.buttons & 2),
                                   VehicleSample(pos, vel, vehicle.yaw), stylus_velocity=ds.velocity,
                                   period_s=servo_dt, applied_force=ds.force,
@@ -302,15 +303,15 @@ def run_trial(spec: TrialSpec) -> TrialResult:
             rms_now, continuous_force = device.force_budget
             rms_force = max(rms_force, rms_now)
             if engaged:
-                f = out.force_device
-                device.command_force((float(f[0]), float(f[1]), float(f[2])))
-                sp = out.velocity_setpoint
-                vehicle.set_setpoint(Setpoint.velocity_ned(float(sp[0]), float(sp[1]), 0.0, out.yaw_rate))
+                f = out.force_device.tolist()
+                device.command_force(f)
+                sp_n, sp_e = out.velocity_setpoint.tolist()
+                vehicle.set_setpoint(Setpoint.velocity_ned(sp_n, sp_e, 0.0, out.yaw_rate))
                 if t_start is None and not out.in_dead_zone:
                     t_start = vehicle.t
                     next_record = t_start
                     start_state = (vehicle.n, vehicle.e, vehicle.vn, vehicle.ve, vehicle.contact_time)
-                fn = math.hypot(float(f[0]), float(f[2]))
+                fn = math.hypot(f[0], f[2])
                 force_sum += fn
                 force_max = max(force_max, fn)
                 force_ticks += 1
