@@ -56,12 +56,12 @@ PAPER_N_FAILURES = 23
 PAPER_PRF_FAILURES = 25
 
 BASE_GRID: dict[str, tuple[float, ...]] = {
-    "v_pref": (1.25, 1.30, 1.35),
-    "pos_noise_m": (0.072, 0.075, 0.078),
+    "v_pref": (1.15, 1.20, 1.25, 1.30),
+    "pos_noise_m": (0.075, 0.078, 0.081, 0.084),
 }
 FORCE_GRID: dict[str, tuple[float, ...]] = {
-    "compliance_gain": (0.0, 0.5, 1.0),
-    "distraction_gain": (1.0, 1.5, 2.0),
+    "compliance_gain": (0.5, 0.75, 1.0),
+    "distraction_gain": (0.5, 0.75, 1.0, 1.25, 1.5),
 }
 
 
