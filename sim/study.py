@@ -36,8 +36,12 @@ noise 0.072, compliance 0):
   18 differences exclude 0, all small (D_total N +0.18 m of ~36 m, T_trial CBF -0.37 s of ~33 s,
   V_avg +0.003-0.006 m/s); the failure differences' CIs contain 0.
 
-So the default is 200 Hz / 200 Hz, where the model was calibrated (see the README's study
-section).
+With later pilots (compliance, calibrated at 200 Hz) 200 Hz / 200 Hz stays within the
+noise of 1 kHz: 280 and 278 of 288 trials end the same way with two calibrations, 3 and
+2 of the 18 differences exclude 0, all but one in PRF (its failures +4, CI +1..+7, with
+the second), and 7 and 6 of the 7 verdicts are the same (CBF/N's p 0.039 against 0.091).
+100 Hz / 100 Hz moved N's failures by 6 (CI +1..+11). So the default is 200 Hz / 200 Hz,
+where the model is calibrated (see the README's study section).
 
 Trials run in parallel through a pluggable :class:`TrialExecutor`: local processes by
 default (:class:`LocalExecutor`), :class:`SerialExecutor`, or :class:`RayExecutor`
