@@ -47,18 +47,24 @@ class VelocityCommand:
     in_dead_zone: bool
 
 
+def _body_to_world(forward: float, right: float, yaw: float) -> tuple[float, float]:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return (c * forward - s * right, s * forward + c * right)
+
+
+def _world_to_body(north: float, east: float, yaw: float) -> tuple[float, float]:
+    c, s = math.cos(yaw), math.sin(yaw)
+    return (c * north + s * east, -s * north + c * east)
+
+
 def body_to_world(vector_body: np.ndarray, yaw: float) -> np.ndarray:
     """(forward, right) -> (north, east) for the vehicle's yaw (rad)."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    f, r = float(vector_body[0]), float(vector_body[1])
-    return np.array((c * f - s * r, s * f + c * r))
+    return np.array(_body_to_world(float(vector_body[0]), float(vector_body[1]), yaw))
 
 
 def world_to_body(vector_world: np.ndarray, yaw: float) -> np.ndarray:
     """(north, east) -> (forward, right) for the vehicle's yaw (rad)."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    n, e = float(vector_world[0]), float(vector_world[1])
-    return np.array((c * n + s * e, -s * n + c * e))
+    return np.array(_world_to_body(float(vector_world[0]), float(vector_world[1]), yaw))
 
 
 def stylus_to_velocity(stylus_device: np.ndarray, yaw: float, params: TeleopParams) -> VelocityCommand:
@@ -77,8 +83,7 @@ def stylus_to_velocity(stylus_device: np.ndarray, yaw: float, params: TeleopPara
     speed = min((distance - params.dead_zone_m) / params.gain_m_per_mps, params.max_speed)
     scale = speed / distance
     f, r = forward * scale, right * scale
-    c, s = math.cos(yaw), math.sin(yaw)  # body_to_world, inlined (a 1 kHz path)
-    return VelocityCommand(np.array((c * f - s * r, s * f + c * r)), np.array((f, r)), False)
+    return VelocityCommand(np.array(_body_to_world(f, r, yaw)), np.array((f, r)), False)
 
 
 def yaw_rate_command(ccw_pressed: bool, cw_pressed: bool, params: TeleopParams) -> float:
@@ -109,6 +114,5 @@ def world_force_to_device(force_world: np.ndarray, yaw: float) -> np.ndarray:
 
 def force_world_to_device(north: float, east: float, yaw: float) -> tuple[float, float, float]:
     """:func:`world_force_to_device` on floats: (north, east) N -> (x, y, z) N, device frame."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    forward, right = c * north + s * east, -s * north + c * east
+    forward, right = _world_to_body(north, east, yaw)
     return (right, 0.0, -forward)
