@@ -1,7 +1,8 @@
 """Benchmark of the simulated user study (sim/study.py).
 
 1. The default study, as ``haptic-cbf study`` runs it (12 subjects x 3 conditions x 8
-   trials at the calibrated rates, servo 200 Hz / physics 200 Hz), on all workers.
+   trials at the calibrated rates, servo 100 Hz / physics 200 Hz, without the passivity
+   controller), on all workers.
    Target: <= 60 s on 2 cores. ``--serial`` adds a one-worker run for the speed-up.
 2. The same full study at the service's 1 kHz, and the two side by side: the paper's seven
    findings at each rate, outcomes trial by trial (same seeds), and the differences

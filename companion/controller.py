@@ -213,14 +213,14 @@ class TeleopController:
         max_step: float | None = None,
     ) -> tuple[float, float, float]:
         """The device-port force (N, device frame) for the force law's ``f``: latency scaling
-        and coupling damper for the CBF force, then the passivity controller for any force."""
+        and coupling damper for the CBF force, then the passivity observer and (with
+        ``force.passivity``) controller for any force."""
         fp = self.params.force
         if self.condition is Condition.CBF and self.mode is not CommandMode.FILTER:
             k = latency_gain(self.cbf_stiffness, fp.coupling_damping, fp.device_latency_s, period_s)
             f = coupling_force((f[0] * k, f[1] * k, f[2] * k), velocity, fp.coupling_damping)
-        if fp.passivity:
-            f = self.port.step(f, velocity, period_s, applied, max_step)
-        return f
+        # the observer always books the port's energy; the controller acts only when enabled
+        return self.port.step(f, velocity, period_s, applied, max_step)
 
     def reset_port(self) -> None:
         """At engagement: the port starts from rest (the observer's energy is zeroed)."""

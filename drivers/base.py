@@ -545,8 +545,12 @@ class HapticDevice(abc.ABC):
             self._service_watchdog(now)
             if sample is None:
                 raise DeviceTimeoutError(f"{self.backend}: no sample within {wait:.3f} s")
-            values = (*sample.position, *sample.velocity, sample.timestamp)
-            if not all(map(math.isfinite, values)):
+            (px, py, pz), (vx, vy, vz) = sample.position, sample.velocity
+            # a finite sum means every term is finite (NaN and inf propagate); only a
+            # non-finite sum needs the term-by-term check
+            if not math.isfinite(px + py + pz + vx + vy + vz + sample.timestamp) and not all(
+                map(math.isfinite, (px, py, pz, vx, vy, vz, sample.timestamp))
+            ):
                 self._stats.protocol_errors += 1
                 raise ProtocolError(f"{self.backend}: non-finite sample {sample!r} dropped")
             ts = max(sample.timestamp, self._last_ts)

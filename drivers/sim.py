@@ -260,20 +260,21 @@ class StylusModel:
             self.position = action.position
             self.velocity = action.velocity if action.velocity is not None else ZERO
             return
-        lo, hi = self.workspace
-        new_p: list[float] = []
-        new_v: list[float] = []
-        for i in range(3):
-            a = (action.force[i] + motor[i] - self.damping * v[i]) / self.mass
-            vi = v[i] + a * dt
-            pi = p[i] + vi * dt
-            if pi < lo[i] or pi > hi[i]:
-                pi = min(max(pi, lo[i]), hi[i])
-                vi = 0.0
-            new_p.append(pi)
-            new_v.append(vi)
-        self.position = (new_p[0], new_p[1], new_p[2])
-        self.velocity = (new_v[0], new_v[1], new_v[2])
+        (lo_x, lo_y, lo_z), (hi_x, hi_y, hi_z) = self.workspace
+        f, c, mass = action.force, self.damping, self.mass
+        # semi-implicit Euler per axis, stopped (v = 0) at the workspace's hard stops
+        vx = v[0] + (f[0] + motor[0] - c * v[0]) / mass * dt
+        vy = v[1] + (f[1] + motor[1] - c * v[1]) / mass * dt
+        vz = v[2] + (f[2] + motor[2] - c * v[2]) / mass * dt
+        px, py, pz = p[0] + vx * dt, p[1] + vy * dt, p[2] + vz * dt
+        if px < lo_x or px > hi_x:
+            px, vx = min(max(px, lo_x), hi_x), 0.0
+        if py < lo_y or py > hi_y:
+            py, vy = min(max(py, lo_y), hi_y), 0.0
+        if pz < lo_z or pz > hi_z:
+            pz, vz = min(max(pz, lo_z), hi_z), 0.0
+        self.position = (px, py, pz)
+        self.velocity = (vx, vy, vz)
 
 
 class SimDevice(HapticDevice):

@@ -1,9 +1,10 @@
 """Calibrate the simulated pilot on the paper's numbers, with condition CBF held out.
 
-``python -m sim.calibrate`` runs two stages on the default
-study (12 subjects x 8 trials, seed 0, the paper's map, servo 200 Hz / physics 200 Hz) and
-prints every grid point, the point chosen and whether it is the one published in
-:mod:`sim.pilot` (exit 0) or not (exit 1):
+``python -m sim.calibrate`` runs two stages on the default study (12 subjects x 8
+trials, seed 0, the paper's map, servo 100 Hz / physics 200 Hz, the force laws rendered
+without the passivity controller, as the paper's device) and prints every grid point,
+the point chosen and whether it is the one published in :mod:`sim.pilot` (exit 0) or
+not (exit 1):
 
 1. **Base pilot, on condition N** (no force: nothing of the force response acts). The
    medians of ``v_pref`` and ``pos_noise_m`` on a grid; loss |failures - 23| (the paper's
@@ -60,8 +61,8 @@ BASE_GRID: dict[str, tuple[float, ...]] = {
     "pos_noise_m": (0.075, 0.078, 0.081, 0.084),
 }
 FORCE_GRID: dict[str, tuple[float, ...]] = {
-    "compliance_gain": (0.5, 0.75, 1.0),
-    "distraction_gain": (0.5, 0.75, 1.0, 1.25, 1.5),
+    "compliance_gain": (0.25, 0.5, 0.75, 1.0),
+    "distraction_gain": (1.5, 2.0, 2.5, 3.0, 3.5),
 }
 
 

@@ -122,58 +122,64 @@ no force (condition N) none of them acts, so condition N is the base pilot uncha
   IEEE Trans Haptics 1:121).
 
 Calibration (``python -m sim.calibrate``: 12 subjects x 8 trials, seed 0, the paper's
-map, servo 200 Hz / physics 200 Hz, the study's default rates; CBF is never run). Which
-condition informed which parameter (a tie in loss goes to the point nearest the grid's
-centre, the middle of the prior ranges; an even-length axis counts its lower middle):
+map, servo 100 Hz / physics 200 Hz, the study's default rates, and its rendering: the
+force laws without the port's passivity controller, as the paper's device; CBF is never
+run). Which condition informed which parameter (a tie in loss goes to the point nearest
+the grid's centre, the middle of the prior ranges; an even-length axis counts its lower
+middle):
 
 - **Stage 1, condition N -> the base pilot.** The medians of ``v_pref`` and
   ``pos_noise_m`` on a grid, loss |failures - 23| (the paper's 23 of 96). With no force,
   nothing of the force response acts. N failures of 96 | mean T_trial of successes (s)::
 
       v_pref | pos_noise_m   0.075       0.078       0.081       0.084
-      1.15                   18 | 34.9   22 | 34.9   26 | 34.8   33 | 35.3
-      1.20                   17 | 33.8   22 | 34.0   25 | 34.2   25 | 34.6
-      1.25                   17 | 33.2   24 | 33.1   27 | 33.3   26 | 33.4
-      1.30                   25 | 32.5   27 | 33.0   26 | 33.0   30 | 33.2
+      1.15                   17 | 34.9   23 | 34.8   28 | 34.8   34 | 35.2
+      1.20                   16 | 33.9   23 | 34.1   24 | 34.4   28 | 34.5
+      1.25                   18 | 33.1   24 | 33.2   25 | 33.5   27 | 33.5
+      1.30                   25 | 32.8   25 | 33.0   25 | 33.0   28 | 33.2
 
-  Chosen: v_pref 1.20 m/s, pos_noise 0.078 m (22 failures; three points tie at loss 1,
-  all at 0.078 m, and the tie goes to the centre). The noise sets the count and the
-  speed hardly does: along 0.078 m the count is 22, 22, 24, 27 from 1.15 to 1.30 m/s,
-  and neighbours differ by up to 8 (the Poisson s.d. of 23 is 4.8), so the fit pins
-  ``pos_noise_m`` and leaves ``v_pref`` to the prior. (An earlier 3 x 3 grid, v_pref
-  1.25-1.35 x pos_noise 0.072-0.078, chose its corner 1.25 / 0.078 with 24; the points it
-  shares with this grid gave the same counts. With a 25 Hz servo the same count came at
-  1.25 / 0.072: N crashes more at 25 Hz; a first version with a 0.5 m minimum aim
-  distance crashed 36/96 at 1.45 / 0.08, the 1.0 m minimum, Land & Horwood's far point,
-  brought that to 28.) T_trial falls with v_pref by about 2.4 s per 0.15 m/s (corners
-  and targets cap the speed) and was not tuned. The crashes come mostly from noisy
-  perception while flying sideways or backwards along the east lane, and from overshoot
-  at the corners.
+  Chosen: v_pref 1.20 m/s, pos_noise 0.078 m (23 failures; 1.15 / 0.078 ties at loss 0
+  and the tie goes to the centre). The noise sets the count and the speed hardly does:
+  along 0.078 m the count is 23, 23, 24, 25 from 1.15 to 1.30 m/s, and neighbours differ
+  by up to 7 (the Poisson s.d. of 23 is 4.8), so the fit pins ``pos_noise_m`` and leaves
+  ``v_pref`` to the prior. At the earlier 200 Hz servo the same grid chose the same
+  point with 22 failures (counts within 1-4 of these); an earlier 3 x 3 grid, v_pref
+  1.25-1.35 x pos_noise 0.072-0.078, chose its corner 1.25 / 0.078. With a 25 Hz servo the
+  same count came at 1.25 / 0.072: N crashes more at 25 Hz; a first version with a 0.5 m
+  minimum aim distance crashed 36/96 at 1.45 / 0.08, the 1.0 m minimum, Land & Horwood's
+  far point, brought that to 28. T_trial falls with v_pref by about 2 s per 0.15 m/s
+  (corners and targets cap the speed) and was not tuned. The crashes come mostly from
+  noisy perception while flying sideways or backwards along the east lane, and from
+  overshoot at the corners.
 - **Stage 2, condition PRF (against stage 1's N trials) -> the response to force.**
   ``compliance_gain`` x ``distraction_gain`` on a grid (``trust_loss_per_s`` 1 /s and
   ``distraction_tau_s`` 0.5 s stay where an earlier three-axis grid put them, at a 25 Hz
   servo, before compliance existed; larger trust losses always crashed PRF more);
   ``compliance_gain`` is a fraction of the cue, so 1 (the pilot goes along with a cue
-  it fully trusts) is the end of its range, not of the grid's. Loss |failures - 25| / 5
-  (the paper's 25 of 96, in Poisson s.d.) + 1 for each PRF-vs-N result of the paper the
-  run misses (D_total PRF > N significant; V_avg, T_trial and T_collision n.s.). PRF
-  failures of 96, D_total PRF - N (m), loss (N: 22 failures)::
+  it fully trusts) is the end of its range. Loss |failures - 25| / 5 (the paper's 25 of
+  96, in Poisson s.d.) + 1 for each PRF-vs-N result of the paper the run misses (D_total
+  PRF > N significant; V_avg, T_trial and T_collision n.s.). PRF failures of 96, D_total
+  PRF - N (m), loss (N: 23 failures)::
 
-      compliance | distraction gain:  0.5           0.75          1.0           1.25          1.5
-      0.5                             22 +0.17 1.6  22 +0.31 1.6  23 +0.08 1.4  27 +0.15 1.4  29 +0.16 1.8
-      0.75                            19 -0.07 3.2  22 +0.12 1.6  25 +0.07 2.0  28 +0.05 2.6  28 +0.27 1.6
-      1.0                             23 +0.10 2.4  22 +0.27 1.6  24 +0.06 2.2  26 +0.12 1.2  27 +0.20 1.4
+      compliance | distraction gain:  1.5           2.0           2.5           3.0           3.5
+      0.25                            19 -0.10 3.2  23 +0.24 1.4  23 +0.65 1.4  27 +0.46 1.4  31 +0.23 2.2
+      0.5                             18 -0.00 3.4  22 -0.03 1.6  22 +0.43 1.6  28 +0.25 1.6  29 +0.46 1.8
+      0.75                            18 -0.01 3.4  18 +0.11 2.4  27 +0.13 1.4  26 +0.31 1.2  30 +0.37 2.0
+      1.0                             15 -0.14 4.0  15 +0.42 3.0  20 +0.44 2.0  22 +0.53 1.6  26 +0.47 1.2
 
-  Chosen: compliance 1.0, distraction gain 1.25 (26 failures; D_total +0.12 m, n.s., the
-  one miss). The losses of all 15 points lie within 1.2-3.2, and five of the six that
-  lose more than 1.6 do so by missing T_collision (PRF's contacts significantly
-  shorter, p 0.03-0.05) rather than by the count: the grid is flat within the noise of one population, and the
-  pick among its lowest points is the noise's. No point gives D_total PRF > N: in
-  this model PRF's extra distance (at most +0.3 m here) comes with the extra noise of
-  distraction, and with it extra crashes. (An earlier grid, with the base pilot of
-  v_pref 1.25, chose compliance 1.0 / distraction 1.0 with 26 failures; its points at
-  distraction 1.5 and 2.0 crashed 29-39 times, and the two with D_total significant,
-  +0.9-1.0 m at distraction 2.0, 30 and 34 times.)
+  Chosen: compliance 0.75, distraction gain 3.0 (26 failures; D_total +0.31 m, n.s., the
+  one miss); 1.0 / 3.5 ties at loss 1.2 and the tie goes to the centre. Both are inside
+  the grid. The losses of 12 of the 20 points lie within 1.2-1.6, and the three at
+  distraction 1.5 that lose more do so by missing T_collision too (PRF's contacts
+  significantly shorter) as well as by the count: the grid is flat within the noise of
+  one population, and the pick among its lowest points is the noise's. No point gives
+  D_total PRF > N (at most +0.65 m, p 0.17): in this model PRF's extra distance comes
+  with the extra noise of distraction, and with it extra crashes. The gains are larger
+  than with the passivity controller on: at the earlier 200 Hz servo with it, the grid
+  compliance 0.5-1.0 x distraction 0.5-1.5 chose 1.0 / 1.25 (26 failures); without it
+  that point fails 14 times at 100 Hz and 12 at 1 kHz. The controller took away much
+  of PRF's push on a yielding hand (its energy is positive whenever the hand gives way
+  to the field), and so did some of what distraction does now.
 
 Drawing other subjects moves every count a lot: with the base pilot and a plain-spring
 hand (at the earlier 50 Hz physics), N gave 22, 15 and 6 failures with seeds 0, 1 and 2, more than the Poisson noise
@@ -237,7 +243,7 @@ class ForceResponse:
     cocontraction_relax_s: float = 1.0
     expectation_tau_s: float = 1.0
     correction_gain: float = 1.0
-    compliance_gain: float = 1.0
+    compliance_gain: float = 0.75
     correction_delay_s: float = 0.15
     correction_build_s: float = 0.2
     trust_initial: float = 1.0
@@ -245,7 +251,7 @@ class ForceResponse:
     trust_gain_per_s: float = 0.5
     notice_n: float = 0.25
     explain_horizon_s: float = 3.0
-    distraction_gain: float = 1.25
+    distraction_gain: float = 3.0
     distraction_tau_s: float = 0.5
 
     def __post_init__(self) -> None:

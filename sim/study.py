@@ -6,7 +6,7 @@ counterbalanced order (Williams Latin square); a trial starts at the first non-z
 velocity command and ends over the last target or at a crash (``max_trial_s`` bounds it:
 outcome "timeout", not a failure).
 
-One trial in lockstep (the control law at ``servo_hz``: 200 Hz by default, the rate the
+One trial in lockstep (the control law at ``servo_hz``: 100 Hz by default, the rate the
 pilot model was calibrated at; the service runs 1 kHz)::
 
     SimDevice.read()        -> the pilot's hand acts, the stylus integrates one period
@@ -20,28 +20,31 @@ sub-stepped with the force and setpoint held between servo ticks: the hand-stylu
 mass-spring-damper is unstable under semi-implicit Euler at 25 Hz. The pilot decides at
 its own fixed 25 Hz and draws its noise on that clock, so a trial's random stream is the
 same at every servo rate and rates can be compared trial by trial
-(``benchmarks/bench_study.py``, the full study). Against 1 kHz, the faithful rate (the
-service's and the Touch's servo rate), with the same pilots (base pilot v_pref 1.25,
-noise 0.072, compliance 0):
+(``benchmarks/bench_study.py``, the full study) against 1 kHz, the faithful rate (the
+service's and the Touch's servo rate).
 
-- 25 Hz / 50 Hz (an earlier default): D_total and T_trial 1-3 % shorter in every
-  condition, CIs excluding 0: the hand-stylus spring integrated at 50 Hz.
-- 25 Hz / 200 Hz: 267 of 288 trials end the same way; 6 of 18 differences (failures,
+The force laws are rendered as the paper's device did, without the port's passivity
+controller (:func:`study_params`; the coupling damper and latency scaling of the CBF
+force stay). The controller made the study's results depend on the servo rate: with the
+pilots of the 200 Hz calibration (compliance 1.0, distraction 1.25), PRF failed 23 times
+at 100 Hz / 200 Hz, 27 at 100 Hz / 1 kHz physics and 30 at 1 kHz (1 kHz - 100 Hz: +7, CI
++2..+12); without it 14 at 100 Hz and 12 at 1 kHz. Without it, against 1 kHz with the
+same pilots:
+
+- 100 Hz / 100 Hz: 277 of 288 trials end the same way; 3 of 18 differences (failures,
   log rate ratios, condition means; 95 % CIs from a bootstrap over subjects) exclude 0,
-  among them N's failures (1 kHz - 25 Hz: -5, CI -10..-1): N crashes more at 25 Hz
-  (its 40 ms setpoint hold, most likely).
-- 100 Hz / 200 Hz: 282 of 288 the same; 6 of 18 exclude 0 (all small: D_total 0.1-0.2 m,
-  T_trial CBF -0.4 s), and one finding's verdict flips (T_collision, p 0.05 either side).
-- 200 Hz / 200 Hz: 281 of 288 the same; every finding judged the same as at 1 kHz; 4 of
-  18 differences exclude 0, all small (D_total N +0.18 m of ~36 m, T_trial CBF -0.37 s of ~33 s,
-  V_avg +0.003-0.006 m/s); the failure differences' CIs contain 0.
+  all in PRF (D_total +0.51 m, T_trial +0.55 s).
+- 100 Hz / 200 Hz: 281 of 288 the same; 2 of 18 exclude 0, both in PRF and small
+  (D_total +0.18 m of ~36 m, T_collision +0.017 s); failures N -1, PRF -2, CBF +2.
+- 200 Hz / 200 Hz: 282 of 288 the same; none of the 18 excludes 0.
 
-With later pilots (compliance, calibrated at 200 Hz) 200 Hz / 200 Hz stays within the
-noise of 1 kHz: 280 and 278 of 288 trials end the same way with two calibrations, 3 and
-2 of the 18 differences exclude 0, all but one in PRF (its failures +4, CI +1..+7, with
-the second), and 7 and 6 of the 7 verdicts are the same (CBF/N's p 0.039 against 0.091).
-100 Hz / 100 Hz moved N's failures by 6 (CI +1..+11). So the default is 200 Hz / 200 Hz,
-where the model is calibrated (see the README's study section).
+Earlier (with the passivity controller, pilots without compliance) 25 Hz moved N's
+failures by -5 (its 40 ms setpoint hold) and 50 Hz physics shortened D_total in every
+condition. The default is 100 Hz / 200 Hz, where the model is calibrated (compliance
+0.75, distraction 3.0). There, against 1 kHz, 272 of 288 trials end the same way and none
+of the 18 differences excludes 0; two verdicts differ on a p near 0.05 (CBF/PRF 0.041
+against 0.2; T_trial). ``bench_study.py`` reruns the comparison (see the README's study
+section).
 
 Trials run in parallel through a pluggable :class:`TrialExecutor`: local processes by
 default (:class:`LocalExecutor`), :class:`SerialExecutor`, or :class:`RayExecutor`
@@ -88,6 +91,7 @@ __all__ = [
     "physics_substeps",
     "run_study",
     "run_trial",
+    "study_params",
     "trial_specs",
 ]
 
@@ -99,11 +103,20 @@ CONDITION_CODES = {c: i for i, c in enumerate(Condition)}
 MIN_PHYSICS_HZ = 100.0
 
 #: The rates the pilot model was calibrated at (``sim/calibrate.py``), the study's default:
-#: servo 200 Hz, physics 200 Hz. ``benchmarks/bench_study.py`` runs the full study at these
-#: and at the service's 1 kHz side by side (see the module docstring: at 200 Hz every
-#: finding is judged as at 1 kHz; a 25 Hz servo moved N's failures).
-CALIBRATED_SERVO_HZ = 200.0
+#: servo 100 Hz, physics 200 Hz. ``benchmarks/bench_study.py`` runs the full study at these
+#: and at the service's 1 kHz side by side (see the module docstring).
+CALIBRATED_SERVO_HZ = 100.0
 CALIBRATED_PHYSICS_HZ = 200.0
+
+
+def study_params() -> CoreParams:
+    """The core parameters the study is calibrated with: the service's defaults with the
+    port's time-domain passivity controller off, as the paper's device rendered its force
+    laws. The controller's action depends on the servo rate (PRF's failures 23 at 100 Hz
+    against 30 at 1 kHz with it, 14 against 12 without; see the module docstring), so a
+    study at any rate but 1 kHz would misjudge it. ``haptic-cbf study --passivity on``
+    flies the service's own rendering."""
+    return CoreParams().with_updates(force={"passivity": False})
 
 
 # ------------------------------------------------------------------------ protocol
@@ -137,7 +150,7 @@ class StudyConfig:
     trials: int = 8
     conditions: tuple[Condition, ...] = (Condition.N, Condition.PRF, Condition.CBF)
     map_name: str = "paper_hallway"
-    params: CoreParams = field(default_factory=CoreParams)
+    params: CoreParams = field(default_factory=study_params)
     servo_hz: float = CALIBRATED_SERVO_HZ
     seed: int = 0
     population: Population = field(default_factory=Population)

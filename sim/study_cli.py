@@ -46,6 +46,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
     p.add_argument("--ray-address", default=None, help="Ray cluster address (default: start a local Ray)")
     p.add_argument("--params", type=Path, default=None, help="TOML with [cbf], [force], [teleop] core parameters")
+    p.add_argument("--passivity", choices=("off", "on"), default=None,
+                   help="the port's passivity controller (off: the paper's rendering, what the model is "
+                   "calibrated with; on: the service's; default off unless --params sets force.passivity)")
     p.add_argument("--cbf-p", type=float, default=None, help="CBF gain p (1/s)")
     p.add_argument("--k-f", type=float, default=None, help="CBF force gain K_f (N per m/s^2)")
     p.add_argument("--prf-d0", type=float, default=None, help="PRF boundary width d0 (m)")
@@ -66,12 +69,22 @@ def register(subparsers: Any) -> None:
 
 
 def _params(args: argparse.Namespace) -> CoreParams:
-    base = CoreParams()
+    """The study's core parameters: :func:`sim.study.study_params`, then ``--params``
+    (a TOML over the core's defaults; passivity stays off unless it sets it), then the flags."""
+    from sim.study import study_params
+
+    base = study_params()
     if args.params is not None:
         with args.params.open("rb") as fh:
-            base = CoreParams.from_mapping(tomllib.load(fh), where=str(args.params))
+            table = tomllib.load(fh)
+        base = CoreParams.from_mapping(table, where=str(args.params))
+        force_table = table.get("force")
+        if not (isinstance(force_table, dict) and "passivity" in force_table):
+            base = base.with_updates(force={"passivity": False})
     cbf: dict[str, float] = {}
-    force: dict[str, float] = {}
+    force: dict[str, float | bool] = {}
+    if args.passivity is not None:
+        force["passivity"] = args.passivity == "on"
     if args.cbf_p is not None:
         cbf["p"] = args.cbf_p
     if args.k_f is not None:
@@ -82,7 +95,7 @@ def _params(args: argparse.Namespace) -> CoreParams:
         force["prf_k"] = args.prf_k
     if args.prf_decel is not None:
         force["prf_max_decel"] = args.prf_decel
-    updates: dict[str, dict[str, float]] = {}
+    updates: dict[str, dict[str, float | bool]] = {}
     if cbf:
         updates["cbf"] = cbf
     if force:
@@ -181,6 +194,9 @@ def run(args: argparse.Namespace) -> int:
             "conditions": ", ".join(c.value for c in conditions),
             "map": config.map_name,
             "servo rate": f"{config.servo_hz:g} Hz (physics >= {config.min_physics_hz:g} Hz)",
+            "passivity controller": "on (the service's rendering; the model was calibrated without it)"
+            if config.params.force.passivity
+            else "off (the paper's rendering, as calibrated)",
             "seed": config.seed,
             "core params": str(asdict(config.params)),
             "wall time": f"{result.wall_s:.1f} s on {result.workers} worker(s)",

@@ -19,7 +19,7 @@ from sim.study import StudyConfig, run_trial, trial_specs
 
 
 def test_live_trial_follows_the_in_process_path() -> None:
-    # the in-process trial at the service's own 1 kHz (the study's default is the calibrated 200 Hz)
+    # the in-process trial at the service's own 1 kHz (the study's default is the calibrated 100 Hz)
     config = StudyConfig(subjects=2, trials=1, conditions=(Condition.CBF,), keep_trajectories=True, servo_hz=1000.0,
                          min_physics_hz=100.0)  # fmt: skip
     spec = trial_specs(config)[0]

@@ -64,6 +64,7 @@ def test_cli_small_study_writes_table_and_report(tmp_path: Path) -> None:
     assert "## The paper's findings" in report and report.count("held out (prediction)") == 6
     assert report.count("| calibration conditions |") == 1 and "## Calibration fit" in report
     assert "| base pilot medians: v_pref 1.2, pos_noise_m 0.078 | N |" in report
+    assert "- **passivity controller**: off (the paper's rendering, as calibrated)" in report
     for fig in ("fig3_failures.png", "fig4_metrics.png"):
         data = (out / fig).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
