@@ -80,7 +80,7 @@ def _params(args: argparse.Namespace) -> CoreParams:
         base = CoreParams.from_mapping(table, where=str(args.params))
         force_table = table.get("force")
         if not (isinstance(force_table, dict) and "passivity" in force_table):
-            base = base.with_updates(force={"passivity": False})
+            base = base.with_updates(force={"passivity": study_params().force.passivity})
     cbf: dict[str, float] = {}
     force: dict[str, float | bool] = {}
     if args.passivity is not None:
