@@ -1,14 +1,23 @@
 """Closed-loop safety: a double integrator driven by the filtered command never leaves
-the safe set, even when the operator pushes straight into walls and corners."""
+the safe set, even when the operator pushes straight into walls and corners.
+
+The CBF condition holds at each servo sample; between samples the command is held, so a
+sampled-data loop can drift past b = 0 by an amount first order in the servo period. On
+the one example found (sliding along the hallway's central block, p = 4) the worst
+super-ellipse value at 2, 1, 0.5 and 0.25 ms was -9.3e-4, -4.4e-4, -1.9e-4 and -7.0e-5,
+i.e. 0.08 mm at 1 ms. So the property is stated in metres: the barrier's first-order
+distance b / |grad b| never falls below -SAMPLED_DATA_TOLERANCE_M.
+"""
 
 from __future__ import annotations
 
 import math
 
 import numpy as np
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
+from companion.barriers import evaluate_barrier
 from companion.cbf import CBFFilter, FilterStatus
 from companion.maps import load_map
 from companion.params import CBFParams
@@ -22,6 +31,7 @@ FILTERS = {
     for margin in (0.0, 0.1)
 }
 DT = 1e-3  # s, the service's servo period
+SAMPLED_DATA_TOLERANCE_M = 5e-4  # m: 6x the worst drift found at 1 ms, 1/200 of the 0.1 m margin
 
 
 def attractors(m) -> list[np.ndarray]:
@@ -61,13 +71,19 @@ def stoppable_velocity(f: CBFFilter, pos: np.ndarray, vel: np.ndarray) -> np.nda
     return np.zeros(2)
 
 
-@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(
-    which=st.sampled_from(sorted(FILTERS)),
-    seed=st.integers(0, 2**31 - 1),
-    push=st.floats(5.0, 60.0),
-)
-def test_pushing_into_walls_and_corners_never_violates_a_barrier(which, seed, push) -> None:
+def barrier_distance_m(f: CBFFilter, position: np.ndarray) -> tuple[float, str]:
+    """The lowest barrier's first-order distance b / |grad b| (m) at ``position``, and its name."""
+    values = f.barrier_values(position)
+    i = int(np.argmin(values))
+    bs = f.barriers
+    r_e = f.radius_m + f.params.margin_m  # the filter's grown radius (m)
+    b, gx, gy, *_ = evaluate_barrier(int(bs.kinds[i]), position[0], position[1], bs.data[i], r_e, bs.field)
+    return float(b) / max(math.hypot(gx, gy), 1e-12), f.names[i]
+
+
+def push_into_the_map(which: tuple, seed: int, push: float, dt: float = DT) -> tuple[float, float, float]:
+    """Fly 2.5 s pushing at one attractor. Returns the deepest crossing of b = 0 as
+    b / |grad b| (m, 0 if none), the largest |u - u_ref| (m/s^2) and the least clearance (m)."""
     f = FILTERS[which]
     m = f.map
     rng = np.random.default_rng(seed)
@@ -79,9 +95,10 @@ def test_pushing_into_walls_and_corners_never_violates_a_barrier(which, seed, pu
     vel = stoppable_velocity(f, pos, rng.normal(size=2) * 1.5)
     targets = attractors(m)
     target = targets[rng.integers(len(targets))]
-    worst = math.inf
+    worst = 0.0
     held_back = 0.0
-    for _ in range(2500):  # 2.5 s of flight at 1 kHz
+    least_clearance = math.inf
+    for _ in range(round(2.5 / dt)):
         direction = target - pos
         norm = float(np.linalg.norm(direction))
         u_ref = direction / norm * push if norm > 1e-9 else np.zeros(2)
@@ -90,14 +107,41 @@ def test_pushing_into_walls_and_corners_never_violates_a_barrier(which, seed, pu
         u = result.u
         assert np.all(np.isfinite(u))
         held_back = max(held_back, float(np.linalg.norm(u - u_ref)))
-        pos = pos + vel * DT + 0.5 * u * DT * DT
-        vel = vel + u * DT
-        worst = min(worst, float(f.barrier_values(pos).min()))
-    assert worst >= -1e-6, (which, worst)
+        pos = pos + vel * dt + 0.5 * u * dt * dt
+        vel = vel + u * dt
+        if float(f.barrier_values(pos).min()) < 0.0:
+            worst = min(worst, barrier_distance_m(f, pos)[0])
+        least_clearance = min(least_clearance, m.clearance(pos))
+    return worst, held_back, least_clearance
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    which=st.sampled_from(sorted(FILTERS)),
+    seed=st.integers(0, 2**31 - 1),
+    push=st.floats(5.0, 60.0),
+)
+# found by Hypothesis: slides along the central block's long side at 0.9 m/s, b drifts to -4.4e-4
+@example(which=("hallway", 4.0, 0.1), seed=646242793, push=5.0)
+def test_pushing_into_walls_and_corners_never_violates_a_barrier(which, seed, push) -> None:
+    f = FILTERS[which]
+    worst, held_back, least_clearance = push_into_the_map(which, seed, push)
+    assert worst >= -SAMPLED_DATA_TOLERANCE_M, (which, worst)
     # the push really met something: the filter held the command back
     assert held_back > 0.5 * push
-    # and the physical disk never touched anything
-    assert m.clearance(pos) >= m.vehicle_radius_m - 0.085 * m.vehicle_radius_m
+    # and the physical disk never touched anything, at any sample (the super-ellipse cuts
+    # the grown box's corners by up to 0.084 r_e: see companion/barriers.py)
+    assert least_clearance >= f.map.vehicle_radius_m - 0.085 * f.map.vehicle_radius_m
+
+
+def test_the_sampled_data_drift_shrinks_with_the_servo_period() -> None:
+    """The drift past b = 0 on the example above is the held command's, not the filter's:
+    a quarter of the period gives well under half of it (first order: a quarter)."""
+    which, seed, push = ("hallway", 4.0, 0.1), 646242793, 5.0
+    at_1ms = push_into_the_map(which, seed, push, dt=1e-3)[0]
+    at_quarter_ms = push_into_the_map(which, seed, push, dt=2.5e-4)[0]
+    assert -SAMPLED_DATA_TOLERANCE_M <= at_1ms < 0.0  # it does cross, by less than the tolerance
+    assert at_quarter_ms > 0.4 * at_1ms, (at_1ms, at_quarter_ms)
 
 
 def test_the_same_push_without_the_filter_does_hit_the_wall() -> None:
