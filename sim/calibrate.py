@@ -17,10 +17,15 @@ not (exit 1):
    each of the paper's PRF-vs-N metric results the run misses: D_total PRF > N (Tukey p <
    0.05) and V_avg, T_trial, T_collision PRF vs N n.s.
 
-CBF is never run here: every CBF result of the study is a prediction. A tie in loss goes
-to the point nearest the grid's centre (the middle of the prior ranges), then to the
-first in the order printed. ``--quick`` evaluates only the published point and
-its neighbours along each axis (what the tests run); the published point must still win.
+CBF is not run before both choices are made: every CBF result of the study is a
+prediction. A tie in loss goes to the point nearest the grid's centre (the middle of the
+prior ranges), then to the first in the order printed. ``--quick`` evaluates only the
+published point and its neighbours along each axis (what the tests run); the published
+point must still win.
+
+``--held-out`` then flies CBF at every stage-2 point, after the choice, and prints its
+failures beside each point's loss: how far the prediction depends on parameters the
+calibration conditions cannot tell apart (the stage-2 grid is flat within the noise).
 """
 
 from __future__ import annotations
@@ -47,6 +52,7 @@ __all__ = [
     "calibrate_force",
     "fit_rows",
     "force_loss",
+    "held_out_failures",
     "main",
     "published_base",
     "published_force",
@@ -61,7 +67,7 @@ BASE_GRID: dict[str, tuple[float, ...]] = {
     "pos_noise_m": (0.075, 0.078, 0.081, 0.084),
 }
 FORCE_GRID: dict[str, tuple[float, ...]] = {
-    "compliance_gain": (0.25, 0.5, 0.75, 1.0),
+    "compliance_gain": (0.0, 0.25, 0.5, 0.75, 1.0),
     "distraction_gain": (1.5, 2.0, 2.5, 3.0, 3.5),
 }
 
@@ -167,7 +173,7 @@ def _off_centre(grid: dict[str, tuple[float, ...]], values: dict[str, float]) ->
 
 
 def _config(population: Population, conditions: tuple[Condition, ...], seed: int) -> StudyConfig:
-    return StudyConfig(conditions=conditions, population=population, seed=seed)
+    return StudyConfig(population=population, seed=seed, fly_only=conditions)
 
 
 def calibrate_base(
@@ -210,6 +216,25 @@ def calibrate_force(
     return best.values, points
 
 
+def held_out_failures(
+    executor: TrialExecutor,
+    base: dict[str, float],
+    points: Sequence[GridPoint],
+    *,
+    seed: int = 0,
+    report: Callable[[str], None] = print,
+) -> list[tuple[GridPoint, int]]:
+    """After the choice: CBF's failures (of subjects x trials) at each stage-2 point."""
+    population = base_population(base)
+    out: list[tuple[GridPoint, int]] = []
+    for gp in points:
+        pop = replace(population, force_response=population.force_response.with_updates(**gp.values))
+        fails = run_study(_config(pop, (Condition.CBF,), seed), executor, progress=False).failures()["CBF"]
+        out.append((gp, fails))
+        report(f"  held out: force {gp.values}: loss {gp.loss:.3g}; CBF failures {fails}")
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sim.calibrate", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
@@ -217,7 +242,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="only the published point and its grid neighbours")
     ap.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
     ap.add_argument("--seed", type=int, default=0, help="the study's seed (0: the default study)")
+    ap.add_argument("--held-out", action="store_true",
+                    help="after stage 2, fly CBF at every stage-2 point (the prediction's spread)")  # fmt: skip
     args = ap.parse_args(argv)
+    if args.held_out and args.stage == "base":
+        ap.error("--held-out needs stage 2 (--stage force or both)")
     executor = LocalExecutor(args.workers)
     t0 = time.perf_counter()
     reproduced = True
@@ -231,14 +260,20 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"  chosen {base}; published {published_base()}: {'reproduced' if same else 'DIFFERENT'}")
         if args.stage in ("force", "both"):
             print("stage 2, response to force, on condition PRF (target: 25 failures of 96, PRF vs N as the paper)")
-            force, _ = calibrate_force(executor, base, quick=args.quick, seed=args.seed)
+            force, points = calibrate_force(executor, base, quick=args.quick, seed=args.seed)
             same = force == published_force()
             reproduced &= same
             print(f"  chosen {force}; published {published_force()}: {'reproduced' if same else 'DIFFERENT'}")
+            if args.held_out:
+                print("held out, after the choice: condition CBF at every stage-2 point (the paper: 3 of 96)")
+                spread = held_out_failures(executor, base, points, seed=args.seed)
+                fails = [f for _, f in spread]
+                print(f"  CBF failures {min(fails)}-{max(fails)} over {len(fails)} points")
     finally:
         executor.close()
+    cbf = "CBF was run only after the choice" if args.held_out else "CBF was not run"
     print(f"calibration {'reproduced the published parameters' if reproduced else 'differs'} "
-          f"in {time.perf_counter() - t0:.0f} s; CBF was not run")  # fmt: skip
+          f"in {time.perf_counter() - t0:.0f} s; {cbf}")  # fmt: skip
     return 0 if reproduced else 1
 
 

@@ -4,7 +4,9 @@ Protocol: ``subjects`` pilots (default 12, drawn from :class:`sim.pilot.Populati
 the seed), each flies a block of ``trials`` (8) with every condition (N, PRF, CBF) in a
 counterbalanced order (Williams Latin square); a trial starts at the first non-zero
 velocity command and ends over the last target or at a crash (``max_trial_s`` bounds it:
-outcome "timeout", not a failure).
+outcome "timeout", not a failure). A subject flies its n-th trial of the session with the
+practice it has by then (:func:`sim.pilot.practised`); ``fly_only`` flies some of the
+conditions, each block still at its place in the orders (the calibration's runs).
 
 One trial in lockstep (the control law at ``servo_hz``: 100 Hz by default, the rate the
 pilot model was calibrated at; the service runs 1 kHz)::
@@ -72,7 +74,7 @@ from companion.maps import Map, load_map
 from companion.params import CoreParams
 from drivers.sim import PaperSprings, SimDevice
 from sim.metrics import Trajectory, compute_metrics
-from sim.pilot import Observation, Pilot, PilotParams, Population, Route, Scene, draw_subjects
+from sim.pilot import Observation, Pilot, PilotParams, Population, Route, Scene, draw_subjects, practised
 from sim.vehicle import Setpoint, Vehicle
 
 __all__ = [
@@ -158,10 +160,17 @@ class StudyConfig:
     record_hz: float = 20.0
     keep_trajectories: bool = False
     min_physics_hz: float = CALIBRATED_PHYSICS_HZ
+    #: fly only these of ``conditions``, each block at its place in the subjects' orders (so
+    #: at the practice it has there): the calibration's runs of N or PRF alone. None: all.
+    fly_only: tuple[Condition, ...] | None = None
 
     def __post_init__(self) -> None:
         if self.subjects < 1 or self.trials < 1 or not self.conditions:
             raise ValueError("need >= 1 subject, trial and condition")
+        if self.fly_only is not None and (not self.fly_only or not set(self.fly_only) <= set(self.conditions)):
+            raise ValueError(
+                f"fly_only must be a non-empty subset of conditions {self.conditions}, got {self.fly_only}"
+            )
         if not (10.0 <= self.servo_hz <= 5000.0):
             raise ValueError(f"servo_hz must be in [10, 5000], got {self.servo_hz}")
         if not (10.0 <= self.min_physics_hz <= 5000.0):
@@ -201,15 +210,20 @@ def trial_specs(config: StudyConfig, subjects: Sequence[PilotParams] | None = No
     """All trials of the study in protocol order (subject, block, trial)."""
     pilots = list(subjects) if subjects is not None else draw_subjects(config.subjects, config.seed, config.population)
     orders = latin_square(len(config.conditions))
+    session_trials = len(config.conditions) * config.trials
+    flown = set(config.fly_only if config.fly_only is not None else config.conditions)
     specs: list[TrialSpec] = []
     for s, pilot in enumerate(pilots):
         order = orders[s % len(orders)]
         for block, ci in enumerate(order):
             cond = config.conditions[ci]
+            if cond not in flown:
+                continue
             for k in range(config.trials):
                 specs.append(
                     TrialSpec(
-                        subject=s, condition=cond, block=block, trial=k, pilot=pilot,
+                        subject=s, condition=cond, block=block, trial=k,
+                        pilot=practised(pilot, block * config.trials + k + 1, session_trials),
                         seed=(config.seed, s, CONDITION_CODES[cond], k), map_name=config.map_name,
                         params=config.params, servo_hz=config.servo_hz, max_trial_s=config.max_trial_s,
                         record_hz=config.record_hz, keep_trajectory=config.keep_trajectories,

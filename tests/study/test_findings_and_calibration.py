@@ -7,18 +7,23 @@ from dataclasses import replace
 
 import pytest
 
+import sim.calibrate
+from companion.feedback import Condition
 from sim.calibrate import (
     BASE_GRID,
     FORCE_GRID,
+    GridPoint,
     calibrate_base,
     calibrate_force,
     force_loss,
+    held_out_failures,
+    main,
     published_base,
     published_force,
 )
 from sim.findings import judge_findings
 from sim.stats import Analysis, AnovaResult, PoissonResult, RateRatio, TukeyPair
-from sim.study import LocalExecutor
+from sim.study import LocalExecutor, StudyConfig, run_study
 
 CONDS = ("N", "PRF", "CBF")
 
@@ -121,3 +126,34 @@ def test_force_loss_counts_each_missed_metric() -> None:
     assert summary.startswith("PRF failures 2;")
     assert "d_total +3" in summary and "miss" not in summary.split(";")[1]
     assert loss == pytest.approx(abs(2 - 25) / 5.0)
+
+
+def test_the_held_out_spread_flies_cbf_at_each_point_after_the_choice(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--held-out``: one CBF count per stage-2 point, each the CBF failures of that
+    point's population (checked against a study run directly); small studies here."""
+    monkeypatch.setattr(
+        sim.calibrate, "_config",
+        lambda pop, conds, seed: StudyConfig(subjects=2, trials=1, population=pop, seed=seed, fly_only=conds,
+                                             max_trial_s=15.0),
+    )  # fmt: skip
+    points = [GridPoint({"compliance_gain": c, "distraction_gain": 3.0}, 1.0, "") for c in (0.0, 1.0)]
+    lines: list[str] = []
+    ex = LocalExecutor(1)
+    try:
+        spread = held_out_failures(ex, published_base(), points, report=lines.append)
+        pop = sim.calibrate.base_population(published_base())
+        pop = replace(pop, force_response=pop.force_response.with_updates(compliance_gain=1.0, distraction_gain=3.0))
+        direct = run_study(StudyConfig(subjects=2, trials=1, population=pop, max_trial_s=15.0,
+                                       fly_only=(Condition.CBF,)), ex, progress=False)  # fmt: skip
+    finally:
+        ex.close()
+    assert [gp for gp, _ in spread] == points
+    assert all(0 <= f <= 2 for _, f in spread)
+    assert spread[1][1] == direct.failures()["CBF"]
+    assert len(lines) == 2 and all("held out" in line and "CBF failures" in line for line in lines)
+
+
+def test_the_held_out_spread_needs_stage_two(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["--stage", "base", "--held-out"])
+    assert "--held-out needs stage 2" in capsys.readouterr().err
