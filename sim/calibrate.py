@@ -52,6 +52,7 @@ __all__ = [
     "calibrate_force",
     "fit_rows",
     "force_loss",
+    "force_population",
     "held_out_failures",
     "main",
     "published_base",
@@ -98,6 +99,11 @@ def base_population(values: dict[str, float], population: Population | None = No
     return pop.with_updates(
         v_pref=(values["v_pref"], pop.v_pref[1]), pos_noise_m=(values["pos_noise_m"], pop.pos_noise_m[1])
     )
+
+
+def force_population(population: Population, values: dict[str, float]) -> Population:
+    """``population`` with some of its force-response values replaced (a stage-2 point)."""
+    return replace(population, force_response=population.force_response.with_updates(**values))
 
 
 def base_loss(failures: int) -> float:
@@ -206,7 +212,7 @@ def calibrate_force(
     n_rows = run_study(_config(population, (Condition.N,), seed), executor, progress=False).rows
     points: list[GridPoint] = []
     for values in _grid(FORCE_GRID, published_force(), quick):
-        pop = replace(population, force_response=population.force_response.with_updates(**values))
+        pop = force_population(population, values)
         prf_rows = run_study(_config(pop, (Condition.PRF,), seed), executor, progress=False).rows
         loss, summary = force_loss([*n_rows, *prf_rows])
         gp = GridPoint(values, loss, summary)
@@ -228,7 +234,7 @@ def held_out_failures(
     population = base_population(base)
     out: list[tuple[GridPoint, int]] = []
     for gp in points:
-        pop = replace(population, force_response=population.force_response.with_updates(**gp.values))
+        pop = force_population(population, gp.values)
         fails = run_study(_config(pop, (Condition.CBF,), seed), executor, progress=False).failures()["CBF"]
         out.append((gp, fails))
         report(f"  held out: force {gp.values}: loss {gp.loss:.3g}; CBF failures {fails}")

@@ -71,14 +71,14 @@ def stoppable_velocity(f: CBFFilter, pos: np.ndarray, vel: np.ndarray) -> np.nda
     return np.zeros(2)
 
 
-def barrier_distance_m(f: CBFFilter, position: np.ndarray) -> tuple[float, str]:
-    """The lowest barrier's first-order distance b / |grad b| (m) at ``position``, and its name."""
-    values = f.barrier_values(position)
+def barrier_distance_m(f: CBFFilter, position: np.ndarray, values: np.ndarray) -> float:
+    """The lowest barrier's first-order distance b / |grad b| (m) at ``position``, given
+    every barrier's value there (``f.barrier_values(position)``)."""
     i = int(np.argmin(values))
     bs = f.barriers
     r_e = f.radius_m + f.params.margin_m  # the filter's grown radius (m)
     b, gx, gy, *_ = evaluate_barrier(int(bs.kinds[i]), position[0], position[1], bs.data[i], r_e, bs.field)
-    return float(b) / max(math.hypot(gx, gy), 1e-12), f.names[i]
+    return float(b) / max(math.hypot(gx, gy), 1e-12)
 
 
 def push_into_the_map(which: tuple, seed: int, push: float, dt: float = DT) -> tuple[float, float, float]:
@@ -109,8 +109,9 @@ def push_into_the_map(which: tuple, seed: int, push: float, dt: float = DT) -> t
         held_back = max(held_back, float(np.linalg.norm(u - u_ref)))
         pos = pos + vel * dt + 0.5 * u * dt * dt
         vel = vel + u * dt
-        if float(f.barrier_values(pos).min()) < 0.0:
-            worst = min(worst, barrier_distance_m(f, pos)[0])
+        values = f.barrier_values(pos)
+        if float(values.min()) < 0.0:
+            worst = min(worst, barrier_distance_m(f, pos, values))
         least_clearance = min(least_clearance, m.clearance(pos))
     return worst, held_back, least_clearance
 

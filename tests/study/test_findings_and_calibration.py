@@ -16,6 +16,7 @@ from sim.calibrate import (
     calibrate_base,
     calibrate_force,
     force_loss,
+    force_population,
     held_out_failures,
     main,
     published_base,
@@ -141,8 +142,7 @@ def test_the_held_out_spread_flies_cbf_at_each_point_after_the_choice(monkeypatc
     ex = LocalExecutor(1)
     try:
         spread = held_out_failures(ex, published_base(), points, report=lines.append)
-        pop = sim.calibrate.base_population(published_base())
-        pop = replace(pop, force_response=pop.force_response.with_updates(compliance_gain=1.0, distraction_gain=3.0))
+        pop = force_population(sim.calibrate.base_population(published_base()), points[1].values)
         direct = run_study(StudyConfig(subjects=2, trials=1, population=pop, max_trial_s=15.0,
                                        fly_only=(Condition.CBF,)), ex, progress=False)  # fmt: skip
     finally:
