@@ -23,7 +23,7 @@ from sim.findings import judge_findings
 from sim.metrics import METRIC_NAMES
 from sim.stats import Analysis, analyse, failure_table, subject_means
 
-__all__ = ["PAPER", "figure_failures", "figure_metrics", "write_report"]
+__all__ = ["PAPER", "crash_anatomy", "figure_failures", "figure_metrics", "write_report"]
 
 #: The paper's reported numbers (Zhang, Yang & Khurshid, Sec. V). The PRF-vs-N ratio is
 #: only in a LaTeX comment of the source, not in the printed text.
@@ -134,6 +134,40 @@ def _fmt(v: float, digits: int = 3) -> str:
     return f"{v:.{digits}g}"
 
 
+def crash_anatomy(df: pd.DataFrame, conditions: Sequence[str], notice_n: float = 0.25) -> list[str]:
+    """The report's crash table: per condition, the crashes by obstacle; how many had no
+    force of at least ``notice_n`` N (a pilot notices ~0.25 N, see :mod:`sim.pilot`) over
+    the ``PRE_CRASH_WINDOW_S`` before impact (row field ``pre_crash_force_n``), and how many
+    had none at impact (``impact_force_n``): a force that faded as the vehicle closed in.
+    Empty without those fields (tables of older runs)."""
+    if not {"pre_crash_force_n", "impact_force_n", "outcome"} <= set(df.columns):
+        return []
+    from sim.study import PRE_CRASH_WINDOW_S
+
+    lines = ["## Crashes", "",
+             f"Where each condition's crashes happened, and the force commanded to the device before impact. A "
+             f"crash with no force of {notice_n:g} N or more over its last {PRE_CRASH_WINDOW_S:g} s is one no "
+             "response to force could have prevented at the end: the pilot had only its view, as in N. "
+             "*No force at impact*: the force had faded by the last tick (a CBF barrier that stops asking for "
+             "braking as the approach speeds up, see companion/barriers.py).", "",
+             f"| condition | crashes | by obstacle | no force in the last {PRE_CRASH_WINDOW_S:g} s | "
+             "no force at impact | median largest force (N) |",
+             "|---|---|---|---|---|---|"]  # fmt: skip
+    for c in conditions:
+        crashed = df[(df["condition"] == c) & (df["outcome"] == "crash")]
+        if crashed.empty:
+            lines.append(f"| {c} | 0 | | | | |")
+            continue
+        by = crashed["crash_obstacle"].astype(str).value_counts()
+        where = ", ".join(f"{name} {n}" for name, n in by.items())
+        largest = crashed["pre_crash_force_n"].astype(float)
+        at_impact = crashed["impact_force_n"].astype(float)
+        lines.append(f"| {c} | {len(crashed)} | {where} | {int((largest < notice_n).sum())} | "
+                     f"{int((at_impact < notice_n).sum())} | {float(largest.median()):.2g} |")  # fmt: skip
+    lines.append("")
+    return lines
+
+
 def write_report(
     rows: Sequence[Mapping[str, Any]] | pd.DataFrame,
     conditions: Sequence[str],
@@ -212,7 +246,8 @@ def write_report(
             ci = f"{rr.ci_low:.3g}-{rr.ci_high:.3g}" if math.isfinite(rr.ci_low) else "n/a"
             rr_txt, p_txt = f"{rr.ratio:.3g}", _fmt(rr.p)
         lines.append(f"| {a} / {b} | {rr_txt} | {ci} | {p_txt} | {pr:.3g} | {lo:.3g}-{hi:.3g} | {pp} |")
-    lines += ["", "## Metrics of successful trials (Fig. 4)", "", "![metrics](fig4_metrics.png)", ""]
+    lines += ["", *crash_anatomy(df, conds)]
+    lines += ["## Metrics of successful trials (Fig. 4)", "", "![metrics](fig4_metrics.png)", ""]
     header = "| metric | " + " | ".join(f"{c} mean +- sem" for c in conds) + " | F (this run) | p | Tukey p<0.05 | paper F(2,22) | paper p | paper post-hoc |"  # noqa: E501
     lines += [header, "|" + "---|" * (len(conds) + 6)]
     for metric in METRIC_NAMES:

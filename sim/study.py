@@ -60,6 +60,7 @@ import csv
 import math
 import os
 import time
+from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
@@ -80,6 +81,7 @@ from sim.vehicle import Setpoint, Vehicle
 __all__ = [
     "CALIBRATED_PHYSICS_HZ",
     "CALIBRATED_SERVO_HZ",
+    "PRE_CRASH_WINDOW_S",
     "LocalExecutor",
     "RayExecutor",
     "SerialExecutor",
@@ -98,6 +100,13 @@ __all__ = [
 ]
 
 CONDITION_CODES = {c: i for i, c in enumerate(Condition)}
+
+#: The window (s) before a crash over which a trial's row records the largest force
+#: commanded to the device (``pre_crash_force_n``; ``impact_force_n`` is the force of the
+#: last tick): a pilot's voluntary response to a force starts 0.10-0.15 s after it and the
+#: vehicle's velocity loop needs more to stop, so a crash with no force in its last 0.5 s
+#: is one no response to force could have prevented at the end.
+PRE_CRASH_WINDOW_S = 0.5
 
 #: Lowest rate (Hz) at which the stylus-hand mass-spring-damper and the vehicle are
 #: integrated when a config does not say: semi-implicit Euler of the hand (k ~ 120 N/m +
@@ -315,6 +324,7 @@ def run_trial(spec: TrialSpec) -> TrialResult:
     rms_force = 0.0  # the largest running RMS of the device's force (N)
     continuous_force = math.inf  # its bound (N)
     max_ticks = math.ceil((spec.max_trial_s + 30.0) * spec.servo_hz)
+    recent_force: deque[float] = deque(maxlen=max(1, math.ceil(PRE_CRASH_WINDOW_S * spec.servo_hz)))
     with device:
         ds = device.read()
         for _ in range(max_ticks):
@@ -343,6 +353,7 @@ def run_trial(spec: TrialSpec) -> TrialResult:
                     next_record = t_start
                     start_state = (vehicle.n, vehicle.e, vehicle.vn, vehicle.ve, vehicle.contact_time)
                 fn = math.hypot(f[0], f[2])
+                recent_force.append(fn)
                 force_sum += fn
                 force_max = max(force_max, fn)
                 force_ticks += 1
@@ -402,6 +413,8 @@ def run_trial(spec: TrialSpec) -> TrialResult:
         "t_start": t_start,
         "crash_speed": vehicle.crash.impact_speed if vehicle.crash is not None else 0.0,
         "crash_obstacle": vehicle.crash.obstacle if vehicle.crash is not None else "",
+        "pre_crash_force_n": max(recent_force, default=0.0) if vehicle.crash is not None else 0.0,
+        "impact_force_n": recent_force[-1] if vehicle.crash is not None and recent_force else 0.0,
         "contact_events": vehicle.contact_events,
         "mean_force_n": force_sum / max(force_ticks, 1),
         "max_force_n": force_max,

@@ -50,6 +50,9 @@ def register(subparsers: Any) -> None:
                    help="the port's passivity controller (off: the paper's rendering, what the model is "
                    "calibrated with; on: the service's; default off unless --params sets force.passivity)")
     p.add_argument("--cbf-p", type=float, default=None, help="CBF gain p (1/s)")
+    p.add_argument("--rectangle-barrier", choices=("super_ellipse", "distance"), default=None,
+                   help="a box's CBF barrier: the paper's super-ellipse (default) or the signed distance "
+                   "(see companion/barriers.py and the README's study section)")
     p.add_argument("--k-f", type=float, default=None, help="CBF force gain K_f (N per m/s^2)")
     p.add_argument("--prf-d0", type=float, default=None, help="PRF boundary width d0 (m)")
     p.add_argument("--prf-k", type=float, default=None, help="PRF gain K_PRF (N)")
@@ -81,12 +84,14 @@ def _params(args: argparse.Namespace) -> CoreParams:
         force_table = table.get("force")
         if not (isinstance(force_table, dict) and "passivity" in force_table):
             base = base.with_updates(force={"passivity": study_params().force.passivity})
-    cbf: dict[str, float] = {}
-    force: dict[str, float | bool] = {}
+    cbf: dict[str, float | str] = {}
+    force: dict[str, float | bool | str] = {}
     if args.passivity is not None:
         force["passivity"] = args.passivity == "on"
     if args.cbf_p is not None:
         cbf["p"] = args.cbf_p
+    if args.rectangle_barrier is not None:
+        cbf["rectangle_barrier"] = args.rectangle_barrier
     if args.k_f is not None:
         force["k_f"] = args.k_f
     if args.prf_d0 is not None:
@@ -95,7 +100,7 @@ def _params(args: argparse.Namespace) -> CoreParams:
         force["prf_k"] = args.prf_k
     if args.prf_decel is not None:
         force["prf_max_decel"] = args.prf_decel
-    updates: dict[str, dict[str, float | bool]] = {}
+    updates: dict[str, dict[str, float | bool | str]] = {}
     if cbf:
         updates["cbf"] = cbf
     if force:
@@ -197,6 +202,9 @@ def run(args: argparse.Namespace) -> int:
             "passivity controller": "on (the service's rendering; the model was calibrated without it)"
             if config.params.force.passivity
             else "off (the paper's rendering, as calibrated)",
+            "rectangle barrier": "the paper's super-ellipse"
+            if config.params.cbf.rectangle_barrier == "super_ellipse"
+            else f"{config.params.cbf.rectangle_barrier} (not the paper's super-ellipse)",
             "seed": config.seed,
             "core params": str(asdict(config.params)),
             "wall time": f"{result.wall_s:.1f} s on {result.workers} worker(s)",

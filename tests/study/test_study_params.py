@@ -14,13 +14,15 @@ from sim.study import StudyConfig, study_params
 from sim.study_cli import _params
 
 
-def _args(tmp_path: Path, toml: str | None = None, passivity: str | None = None) -> argparse.Namespace:
+def _args(
+    tmp_path: Path, toml: str | None = None, passivity: str | None = None, rectangle_barrier: str | None = None
+) -> argparse.Namespace:
     path = None
     if toml is not None:
         path = tmp_path / "params.toml"
         path.write_text(toml)
     return argparse.Namespace(params=path, passivity=passivity, cbf_p=None, k_f=None, prf_d0=None, prf_k=None,
-                              prf_decel=None)  # fmt: skip
+                              prf_decel=None, rectangle_barrier=rectangle_barrier)  # fmt: skip
 
 
 def test_the_study_renders_without_the_passivity_controller_and_the_service_with_it() -> None:
@@ -46,3 +48,14 @@ def test_cli_precedence_default_then_toml_then_flag(tmp_path: Path) -> None:
 def test_cli_rejects_an_unknown_params_key(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match=r"force\.passivty"):
         _params(_args(tmp_path, "[force]\npassivty = true\n"))
+
+
+def test_the_rectangle_barrier_is_the_papers_unless_the_toml_or_the_flag_says_otherwise(tmp_path: Path) -> None:
+    assert _params(_args(tmp_path)).cbf.rectangle_barrier == "super_ellipse"
+    assert _params(_args(tmp_path, rectangle_barrier="distance")).cbf.rectangle_barrier == "distance"
+    toml = '[cbf]\nrectangle_barrier = "distance"\n'
+    assert _params(_args(tmp_path, toml)).cbf.rectangle_barrier == "distance"
+    # the flag wins over the TOML
+    assert _params(_args(tmp_path, toml, rectangle_barrier="super_ellipse")).cbf.rectangle_barrier == "super_ellipse"
+    with pytest.raises(ConfigError, match="rectangle_barrier"):
+        _params(_args(tmp_path, '[cbf]\nrectangle_barrier = "ellipse"\n'))
