@@ -22,6 +22,7 @@ from __future__ import annotations
 import enum
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -58,8 +59,7 @@ class CommandMode(enum.Enum):
     BOTH = "both"  #: the safe command and the force
 
 
-@dataclass(frozen=True, slots=True)
-class VehicleSample:
+class VehicleSample(NamedTuple):
     """Vehicle state in the map frame: position (m, NED x, y[, z]), velocity (m/s), yaw
     (rad), and the velocity loop's disturbance acceleration (m/s^2) if it is estimated
     (:class:`~companion.vehicle_model.DisturbanceObserver`), which the safe command cancels."""

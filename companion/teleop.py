@@ -19,7 +19,7 @@ clockwise). u_ref = (v_c - v) / horizon (see :class:`~companion.params.TeleopPar
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -37,8 +37,7 @@ __all__ = [
 ]
 
 
-@dataclass(frozen=True, slots=True)
-class VelocityCommand:
+class VelocityCommand(NamedTuple):
     """A velocity command: ``velocity`` (m/s, world NED x, y), ``body`` (m/s, forward,
     right), ``in_dead_zone`` (the stylus is inside the dead-zone: a hover command)."""
 

@@ -47,7 +47,7 @@ import time
 import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, ClassVar, Literal, Self
+from typing import TYPE_CHECKING, Any, ClassVar, Literal, NamedTuple, Self
 
 from drivers.errors import (
     DeviceConfigError,
@@ -81,8 +81,7 @@ Vec3 = tuple[float, float, float]
 ZERO: Vec3 = (0.0, 0.0, 0.0)
 
 
-@dataclass(frozen=True, slots=True)
-class DeviceState:
+class DeviceState(NamedTuple):
     """One stylus sample in the device frame (x right, y up, z towards the operator).
 
     ``position`` m; ``velocity`` m/s; ``buttons`` bitmask (bit 0 = button 1); ``timestamp`` s
@@ -99,8 +98,7 @@ class DeviceState:
     force: Vec3 = ZERO
 
 
-@dataclass(frozen=True, slots=True)
-class Sample:
+class Sample(NamedTuple):
     """What a backend's ``_read_internal`` returns: m, m/s, button bitmask, s (driver clock)."""
 
     position: Vec3

@@ -25,7 +25,7 @@ import time
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, NamedTuple, Protocol, runtime_checkable
 
 from drivers.base import ZERO, Capabilities, HapticDevice, Sample, Vec3
 from drivers.devicelog import DeviceLog, read_device_log
@@ -59,8 +59,7 @@ def _vec3(value: Sequence[float], name: str) -> Vec3:
     return (x, y, z)
 
 
-@dataclass(frozen=True, slots=True)
-class StylusState:
+class StylusState(NamedTuple):
     """What the operator feels and sees: time s, position m, velocity m/s, rendered force N
     (the device's motor force including the springs)."""
 
@@ -70,8 +69,7 @@ class StylusState:
     rendered_force: Vec3
 
 
-@dataclass(frozen=True, slots=True)
-class HandAction:
+class HandAction(NamedTuple):
     """The hand's action for one device period.
 
     ``force`` N on the stylus; ``buttons`` bitmask held; ``position``/``velocity`` (m, m/s), when

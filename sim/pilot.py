@@ -205,6 +205,17 @@ ranges; an even-length axis counts its lower middle):
   PRF's failures hardly depend on it. Over the 12 points within 0.4 of the best loss,
   CBF is predicted at 12-23 failures. The paper's 3 is below every point.
 
+  Why no point gets near 3 (the report's crash table, after the choice): most of CBF's
+  crashes are into the central block's long side with no force at impact, though the
+  force was near the device's 3.3 N less than 0.5 s before. As the approach speeds up,
+  the paper's super-ellipse row credits the barrier's curvature as braking and stops
+  asking for any (``companion/barriers.py``), so no response to force can act there.
+  With only the box barrier changed to the signed distance (``--rectangle-barrier
+  distance``, this population, nothing of the pilot changed) CBF failed 10 times, none
+  without force at impact; with the vehicle flying the safe command (filter mode) 0.
+  That was run after CBF's results were seen, so it is a diagnosis, not a prediction;
+  the study flies the paper's super-ellipse.
+
 Drawing other subjects moves every count a lot: with the base pilot and a plain-spring
 hand (at the earlier 50 Hz physics), N gave 22, 15 and 6 failures with seeds 0, 1 and 2, more than the Poisson noise
 sqrt(23) ~ 5 of the paper's own count. The calibration is of this population (seed 0),
@@ -221,7 +232,7 @@ import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, fields, replace
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from scipy.sparse import coo_matrix
@@ -611,8 +622,7 @@ def _gaussian_smooth(x: np.ndarray, sigma_samples: float) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------ pilot
-@dataclass(frozen=True, slots=True)
-class Observation:
+class Observation(NamedTuple):
     """The true state the pilot's eyes sample: position (m, NED), velocity (m/s), yaw
     (rad) and the index of the next target not yet inspected (the display shows it)."""
 
