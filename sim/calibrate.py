@@ -26,6 +26,8 @@ point must still win.
 ``--held-out`` then flies CBF at every stage-2 point, after the choice, and prints its
 failures beside each point's loss: how far the prediction depends on parameters the
 calibration conditions cannot tell apart (the stage-2 grid is flat within the noise).
+``--rectangle-barrier distance`` flies those CBF runs with the signed-distance box barrier
+instead of the paper's super-ellipse (a diagnosis: see the README's study section).
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from companion.feedback import Condition
+from companion.params import RECTANGLE_BARRIERS
 from sim.pilot import ForceResponse, Population
 from sim.stats import analyse
 from sim.study import LocalExecutor, StudyConfig, TrialExecutor, run_study
@@ -228,14 +231,19 @@ def held_out_failures(
     points: Sequence[GridPoint],
     *,
     seed: int = 0,
+    rectangle_barrier: str = "super_ellipse",
     report: Callable[[str], None] = print,
 ) -> list[tuple[GridPoint, int]]:
-    """After the choice: CBF's failures (of subjects x trials) at each stage-2 point."""
+    """After the choice: CBF's failures (of subjects x trials) at each stage-2 point, with
+    the CBF's box barrier ``rectangle_barrier`` (the paper's super-ellipse by default;
+    N and PRF, which the choice rests on, do not depend on it)."""
     population = base_population(base)
     out: list[tuple[GridPoint, int]] = []
     for gp in points:
-        pop = force_population(population, gp.values)
-        fails = run_study(_config(pop, (Condition.CBF,), seed), executor, progress=False).failures()["CBF"]
+        config = _config(force_population(population, gp.values), (Condition.CBF,), seed)
+        if rectangle_barrier != config.params.cbf.rectangle_barrier:
+            config = replace(config, params=config.params.with_updates(cbf={"rectangle_barrier": rectangle_barrier}))
+        fails = run_study(config, executor, progress=False).failures()["CBF"]
         out.append((gp, fails))
         report(f"  held out: force {gp.values}: loss {gp.loss:.3g}; CBF failures {fails}")
     return out
@@ -249,7 +257,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
     ap.add_argument("--seed", type=int, default=0, help="the study's seed (0: the default study)")
     ap.add_argument("--held-out", action="store_true",
-                    help="after stage 2, fly CBF at every stage-2 point (the prediction's spread)")  # fmt: skip
+                    help="after stage 2, fly CBF at every stage-2 point (the prediction's spread)")
+    ap.add_argument("--rectangle-barrier", choices=RECTANGLE_BARRIERS, default="super_ellipse",
+                    help="the CBF box barrier of the --held-out runs (default: the paper's super-ellipse)")  # fmt: skip
     args = ap.parse_args(argv)
     if args.held_out and args.stage == "base":
         ap.error("--held-out needs stage 2 (--stage force or both)")
@@ -271,8 +281,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             reproduced &= same
             print(f"  chosen {force}; published {published_force()}: {'reproduced' if same else 'DIFFERENT'}")
             if args.held_out:
-                print("held out, after the choice: condition CBF at every stage-2 point (the paper: 3 of 96)")
-                spread = held_out_failures(executor, base, points, seed=args.seed)
+                print("held out, after the choice: condition CBF at every stage-2 point (the paper: 3 of 96), "
+                      f"box barrier {args.rectangle_barrier}")
+                spread = held_out_failures(executor, base, points, seed=args.seed,
+                                           rectangle_barrier=args.rectangle_barrier)  # fmt: skip
                 fails = [f for _, f in spread]
                 print(f"  CBF failures {min(fails)}-{max(fails)} over {len(fails)} points")
     finally:

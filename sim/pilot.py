@@ -214,7 +214,15 @@ ranges; an even-length axis counts its lower middle):
   distance``, this population, nothing of the pilot changed) CBF failed 10 times, none
   without force at impact; with the vehicle flying the safe command (filter mode) 0.
   That was run after CBF's results were seen, so it is a diagnosis, not a prediction;
-  the study flies the paper's super-ellipse.
+  the study flies the paper's super-ellipse. The held-out spread with the distance
+  barrier (``--held-out --rectangle-barrier distance``), CBF failures of 96::
+
+      compliance | distraction gain:  1.5  2.0  2.5  3.0  3.5
+      0.0                             12   12   12   12   12
+      0.25                             9   10   10   10   11
+      0.5                              8    8    9    9    9
+      0.75                             8    7    7    8    8
+      1.0                              5    6    7    6    8
 
 Drawing other subjects moves every count a lot: with the base pilot and a plain-spring
 hand (at the earlier 50 Hz physics), N gave 22, 15 and 6 failures with seeds 0, 1 and 2, more than the Poisson noise

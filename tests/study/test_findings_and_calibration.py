@@ -4,6 +4,7 @@ script (sim/calibrate.py) reproducing the parameters published in sim/pilot.py."
 from __future__ import annotations
 
 from dataclasses import replace
+from typing import Any
 
 import pytest
 
@@ -151,6 +152,37 @@ def test_the_held_out_spread_flies_cbf_at_each_point_after_the_choice(monkeypatc
     assert all(0 <= f <= 2 for _, f in spread)
     assert spread[1][1] == direct.failures()["CBF"]
     assert len(lines) == 2 and all("held out" in line and "CBF failures" in line for line in lines)
+
+
+def test_the_held_out_spread_can_fly_the_distance_barrier(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--held-out --rectangle-barrier distance``: the same CBF runs with the box barrier
+    replaced, and nothing else (the configs flown are captured; small studies here)."""
+    small = StudyConfig(subjects=2, trials=1, max_trial_s=15.0)
+    monkeypatch.setattr(
+        sim.calibrate, "_config",
+        lambda pop, conds, seed: replace(small, population=pop, seed=seed, fly_only=conds),
+    )  # fmt: skip
+    flown: list[StudyConfig] = []
+    real_run_study = sim.calibrate.run_study
+
+    def recording(config: StudyConfig, *args: Any, **kwargs: Any) -> Any:
+        flown.append(config)
+        return real_run_study(config, *args, **kwargs)
+
+    monkeypatch.setattr(sim.calibrate, "run_study", recording)
+    point = GridPoint({"compliance_gain": 1.0, "distraction_gain": 3.0}, 1.0, "")
+    ex = LocalExecutor(1)
+    try:
+        held_out_failures(ex, published_base(), [point], report=lambda _: None)
+        ((gp, fails),) = held_out_failures(ex, published_base(), [point], rectangle_barrier="distance",
+                                           report=lambda _: None)  # fmt: skip
+    finally:
+        ex.close()
+    paper, distance = flown
+    assert paper.params.cbf.rectangle_barrier == "super_ellipse"
+    assert distance.params.cbf.rectangle_barrier == "distance"
+    assert replace(distance, params=paper.params) == paper  # nothing else differs
+    assert gp == point and 0 <= fails <= 2
 
 
 def test_the_held_out_spread_needs_stage_two(capsys: pytest.CaptureFixture[str]) -> None:
