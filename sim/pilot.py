@@ -205,9 +205,10 @@ ranges; an even-length axis counts its lower middle):
   PRF's failures hardly depend on it. Over the 12 points within 0.4 of the best loss,
   CBF is predicted at 12-23 failures. The paper's 3 is below every point.
 
-  Why no point gets near 3 (the report's crash table, after the choice): most of CBF's
-  crashes are into the central block's long side with no force at impact, though the
-  force was near the device's 3.3 N less than 0.5 s before. As the approach speeds up,
+  Why no point gets near 3 (the report's crash table, after the choice): 12 of CBF's 20
+  crashes are into the central block with no force at impact (9 on its long east side),
+  though in 11 of them the force had been at least 0.27 N, in 7 of them 2.9 N or more,
+  over the last 0.5 s. As the approach speeds up,
   the paper's super-ellipse row credits the barrier's curvature as braking and stops
   asking for any (``companion/barriers.py``), so no response to force can act there.
   With only the box barrier changed to the signed distance (``--rectangle-barrier
