@@ -134,15 +134,20 @@ def _fmt(v: float, digits: int = 3) -> str:
     return f"{v:.{digits}g}"
 
 
-def crash_anatomy(df: pd.DataFrame, conditions: Sequence[str], notice_n: float = 0.25) -> list[str]:
+def crash_anatomy(df: pd.DataFrame, conditions: Sequence[str], notice_n: float | None = None) -> list[str]:
     """The report's crash table: per condition, the crashes by obstacle; how many had no
-    force of at least ``notice_n`` N (a pilot notices ~0.25 N, see :mod:`sim.pilot`) over
-    the ``PRE_CRASH_WINDOW_S`` before impact (row field ``pre_crash_force_n``), and how many
-    had none at impact (``impact_force_n``): a force that faded as the vehicle closed in.
-    Empty without those fields (tables of older runs)."""
+    force of at least ``notice_n`` N (default: the force a pilot notices,
+    ``ForceResponse.notice_n`` in :mod:`sim.pilot`) over the ``PRE_CRASH_WINDOW_S`` before
+    impact (row field ``pre_crash_force_n``), and how many had none at impact
+    (``impact_force_n``): a force that faded as the vehicle closed in. Empty without those
+    fields (tables of older runs)."""
     if not {"pre_crash_force_n", "impact_force_n", "outcome"} <= set(df.columns):
         return []
+    from sim.pilot import ForceResponse
     from sim.study import PRE_CRASH_WINDOW_S
+
+    if notice_n is None:
+        notice_n = ForceResponse.notice_n
 
     lines = ["## Crashes", "",
              f"Where each condition's crashes happened, and the force commanded to the device before impact. A "

@@ -11,13 +11,14 @@ from __future__ import annotations
 import argparse
 import sys
 import tomllib
+from collections.abc import Mapping
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
 from companion.errors import ConfigError
 from companion.feedback import Condition
-from companion.params import CoreParams
+from companion.params import RECTANGLE_BARRIERS, CoreParams
 from sim.study import CALIBRATED_PHYSICS_HZ, CALIBRATED_SERVO_HZ
 
 __all__ = ["calibration_text", "register", "run"]
@@ -50,7 +51,7 @@ def register(subparsers: Any) -> None:
                    help="the port's passivity controller (off: the paper's rendering, what the model is "
                    "calibrated with; on: the service's; default off unless --params sets force.passivity)")
     p.add_argument("--cbf-p", type=float, default=None, help="CBF gain p (1/s)")
-    p.add_argument("--rectangle-barrier", choices=("super_ellipse", "distance"), default=None,
+    p.add_argument("--rectangle-barrier", choices=RECTANGLE_BARRIERS, default=None,
                    help="a box's CBF barrier: the paper's super-ellipse (default) or the signed distance "
                    "(see companion/barriers.py and the README's study section)")
     p.add_argument("--k-f", type=float, default=None, help="CBF force gain K_f (N per m/s^2)")
@@ -85,7 +86,7 @@ def _params(args: argparse.Namespace) -> CoreParams:
         if not (isinstance(force_table, dict) and "passivity" in force_table):
             base = base.with_updates(force={"passivity": study_params().force.passivity})
     cbf: dict[str, float | str] = {}
-    force: dict[str, float | bool | str] = {}
+    force: dict[str, float | bool] = {}
     if args.passivity is not None:
         force["passivity"] = args.passivity == "on"
     if args.cbf_p is not None:
@@ -100,7 +101,7 @@ def _params(args: argparse.Namespace) -> CoreParams:
         force["prf_k"] = args.prf_k
     if args.prf_decel is not None:
         force["prf_max_decel"] = args.prf_decel
-    updates: dict[str, dict[str, float | bool | str]] = {}
+    updates: dict[str, Mapping[str, float | bool | str]] = {}
     if cbf:
         updates["cbf"] = cbf
     if force:
