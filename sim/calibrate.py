@@ -36,7 +36,7 @@ import argparse
 import math
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -134,13 +134,20 @@ def force_loss(rows: Sequence[dict[str, Any]]) -> tuple[float, str]:
     return loss, "; ".join(parts)
 
 
-def fit_rows(rows: Sequence[dict[str, Any]]) -> list[tuple[str, str, str, str]]:
+def fit_rows(
+    rows: Sequence[dict[str, Any]], force_changes: Mapping[str, float] | None = None
+) -> list[tuple[str, str, str, str]]:
     """The calibration fit for a study's report: (parameters, the condition that informed
-    them, the paper's target, this run), with the values published in :mod:`sim.pilot`."""
+    them, the paper's target, this run), with the values published in :mod:`sim.pilot`
+    and any force-response values the run changed (``force_changes``), named as such."""
     conds = {r["condition"] for r in rows}
     out: list[tuple[str, str, str, str]] = []
     base = ", ".join(f"{k} {v:g}" for k, v in published_base().items())
     force = ", ".join(f"{k} {v:g}" for k, v in published_force().items())
+    if force_changes:
+        force += "; changed for this run (not calibrated): " + ", ".join(
+            f"{k} {v:g}" for k, v in force_changes.items()
+        )
     n_fail = sum(bool(r["failed"]) for r in rows if r["condition"] == "N")
     n_trials = sum(r["condition"] == "N" for r in rows)
     n_text = f"{n_fail} of {n_trials}" if "N" in conds else "N not run"

@@ -210,7 +210,16 @@ ranges; an even-length axis counts its lower middle):
   though in 11 of them the force had been at least 0.27 N, in 7 of them 2.9 N or more,
   over the last 0.5 s. As the approach speeds up,
   the paper's super-ellipse row credits the barrier's curvature as braking and stops
-  asking for any (``companion/barriers.py``), so no response to force can act there.
+  asking for any (``companion/barriers.py``): the cue lasts a few tenths of a second
+  before impact, and these pilots follow it too little and too late. A pilot that
+  follows it fully and at once does avoid most of them (``python -m sim.reach``: the
+  family's setting most favourable to the CBF fails 4 times under this barrier), but
+  then it follows PRF too, and PRF fails 5 times, not 25. Over a 25-setting grid of
+  compliance, trust loss and distraction (``python -m sim.reach``; README, "What the
+  pilot family can reach") PRF's and CBF's failures move together (r = 0.91): every
+  setting with PRF at 20 or more has CBF at 12 or more. With the distance barrier they
+  come loose (r = 0.68; one setting reproduces 6 of 7 findings), but a calibration on
+  PRF alone does not choose that setting.
   With only the box barrier changed to the signed distance (``--rectangle-barrier
   distance``, this population, nothing of the pilot changed) CBF failed 10 times, none
   without force at impact; with the vehicle flying the safe command (filter mode) 0.

@@ -15,11 +15,14 @@ it is a diagnosis of the family, run after CBF's results were seen. The default 
 CBF that the family holds: fully compliant with a trusted cue, never losing trust, no
 co-contraction, the fastest voluntary response (0.10 s, Lee & Tatton 1975). The closing
 lines give the lowest CBF failures among the settings that fit PRF about as well as the
-published point (loss within :data:`LOSS_SLACK`), and the most findings any setting
-reproduces.
+published point (or, without it in the list, the best-fitting setting; loss within
+:data:`LOSS_SLACK`), and the most findings any setting reproduces. ``--grid KEY=V1,V2``
+(repeatable) flies every combination of the axes, and ``--setting NAME:KEY=V,...``
+(repeatable) a named setting, before the grid; either replaces the default list.
+``--rectangle-barrier distance`` flies CBF with the signed-distance box.
 
-Each setting costs about as much as two thirds of a default study (PRF and CBF, 192
-trials); the default list takes about 7 minutes on 2 cores.
+Each setting costs about two thirds of a default study (PRF and CBF, 192 trials): the
+default list took 260 s on 2 cores here, a 25-setting grid 1,127 s.
 """
 
 from __future__ import annotations

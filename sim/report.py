@@ -184,12 +184,15 @@ def write_report(
     extra_sections: Sequence[tuple[str, str]] = (),
     held_out: Sequence[str] = ("CBF",),
     calibration_fit: Sequence[tuple[str, str, str, str]] = (),
+    calibrated: bool = True,
 ) -> Path:
     """Write ``report.md`` and the figures into ``out_dir``; returns the report's path.
 
     ``held_out``: the conditions the pilot model was not calibrated on (findings resting
     on them are predictions); ``calibration_fit``: rows (parameter, condition that
-    informed it, target, this run) shown apart from the findings."""
+    informed it, target, this run) shown apart from the findings; ``calibrated`` False:
+    the pilots are not the calibrated ones (a changed response to force), so no finding
+    is a prediction and none rests on calibration alone."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     df = rows.copy() if isinstance(rows, pd.DataFrame) else pd.DataFrame(list(rows))
@@ -206,18 +209,25 @@ def write_report(
     if calibration:
         lines += ["## Pilot model and calibration", "", calibration.strip(), ""]
     if {"N", "PRF", "CBF"} <= set(conds):
+        if calibrated:
+            basis = (f"Findings that involve {', '.join(held_out) or 'no condition'} rest on conditions the "
+                     "pilot model was not calibrated on: they are predictions.")  # fmt: skip
+        else:
+            held_out = ()
+            basis = ("The pilots' response to force was changed for this run and not calibrated: no finding is "
+                     "a prediction, and none is a calibration fit.")  # fmt: skip
         lines += ["## The paper's findings", "",
-                  "Each finding judged in direction and significance (p < 0.05). Findings that involve "
-                  f"{', '.join(held_out) or 'no condition'} rest on conditions the pilot model was not calibrated "
-                  "on: they are predictions.", "",
+                  f"Each finding judged in direction and significance (p < 0.05). {basis}", "",
                   "| finding (paper) | this run | reproduced | rests on |", "|---|---|---|---|"]  # fmt: skip
         findings = judge_findings(analysis, held_out)
         for f in findings:
-            lines.append(f"| {f.paper} | {f.this_run} | {'yes' if f.reproduced else 'no'} | "
-                         f"{'held out (prediction)' if f.held_out else 'calibration conditions'} |")  # fmt: skip
+            rests = ("held out (prediction)" if f.held_out else "calibration conditions") if calibrated else (
+                "not calibrated (changed response to force)")  # fmt: skip
+            lines.append(f"| {f.paper} | {f.this_run} | {'yes' if f.reproduced else 'no'} | {rests} |")
         held = [f for f in findings if f.held_out]
-        lines += ["", f"Reproduced: {sum(f.reproduced for f in findings)} of {len(findings)} "
-                  f"({sum(f.reproduced for f in held)} of the {len(held)} held-out predictions).", ""]  # fmt: skip
+        tail = f" ({sum(f.reproduced for f in held)} of the {len(held)} held-out predictions)" if calibrated else (
+            ", none of them a prediction")  # fmt: skip
+        lines += ["", f"Reproduced: {sum(f.reproduced for f in findings)} of {len(findings)}{tail}.", ""]
     if calibration_fit:
         lines += ["## Calibration fit (not evidence: these were tuned)", "",
                   "| parameter | informed by | target (paper) | this run |", "|---|---|---|---|"]  # fmt: skip

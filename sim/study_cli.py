@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 import tomllib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -60,6 +60,9 @@ def register(subparsers: Any) -> None:
     p.add_argument("--prf-decel", type=float, default=None, help="PRF critical-region deceleration (m/s^2)")
     p.add_argument("--pop", action="append", default=[], metavar="NAME=A,B[,..]",
                    help="override a pilot-population distribution, e.g. v_pref=1.6,0.15")  # fmt: skip
+    p.add_argument("--force-response", action="append", default=[], metavar="NAME=VALUE",
+                   help="change a value of the pilots' response to force (sim.pilot.ForceResponse), e.g. "
+                   "compliance_gain=1.0; the run is then not the calibrated one and CBF is not held out")  # fmt: skip
     p.add_argument("--out", type=Path, default=Path("study_out"), help="output directory (study_out)")
     p.add_argument("--no-report", action="store_true", help="write the tables only")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -107,6 +110,26 @@ def _params(args: argparse.Namespace) -> CoreParams:
     if force:
         updates["force"] = force
     return base.with_updates(**updates) if updates else base
+
+
+def force_response_changes(items: Sequence[str]) -> dict[str, float]:
+    """``--force-response NAME=VALUE`` items -> {name: value}, each checked against
+    :class:`sim.pilot.ForceResponse` (an unknown name or a bad value is a ConfigError)."""
+    from sim.pilot import ForceResponse
+
+    out: dict[str, float] = {}
+    for item in items:
+        name, eq, raw = item.partition("=")
+        name = name.strip()
+        try:
+            if not eq:
+                raise ValueError("expected NAME=VALUE")
+            value = float(raw)
+            ForceResponse().with_updates(**{name: value})
+        except ValueError as exc:
+            raise ConfigError(f"--force-response {item!r}: {exc}") from None
+        out[name] = value
+    return out
 
 
 def calibration_text(population: Any) -> str:
@@ -173,6 +196,11 @@ def run(args: argparse.Namespace) -> int:
             population = population.with_updates(**{name.strip(): tuple(float(v) for v in values.split(","))})
         except ValueError as exc:
             raise ConfigError(f"--pop {item!r}: {exc}") from None
+    force_changes = force_response_changes(args.force_response)
+    if force_changes:
+        population = population.with_updates(
+            force_response=population.force_response.with_updates(**force_changes)
+        )
     try:
         config = StudyConfig(
             subjects=args.subjects, trials=args.trials, conditions=conditions, map_name=args.map,
@@ -206,6 +234,10 @@ def run(args: argparse.Namespace) -> int:
             "rectangle barrier": "the paper's super-ellipse"
             if config.params.cbf.rectangle_barrier == "super_ellipse"
             else f"{config.params.cbf.rectangle_barrier} (not the paper's super-ellipse)",
+            "force response": "as published (calibrated on PRF)"
+            if not force_changes
+            else "changed from the published: " + ", ".join(f"{k} {v:g}" for k, v in force_changes.items())
+            + " (not calibrated; CBF is not held out)",
             "seed": config.seed,
             "core params": str(asdict(config.params)),
             "wall time": f"{result.wall_s:.1f} s on {result.workers} worker(s)",
@@ -214,7 +246,8 @@ def run(args: argparse.Namespace) -> int:
         from sim.calibrate import fit_rows
 
         report = write_report(result.rows, [c.value for c in conditions], out, setup=setup,
-                              calibration=calibration_text(population), held_out=("CBF",),
-                              calibration_fit=fit_rows(result.rows))  # fmt: skip
+                              calibration=calibration_text(population),
+                              held_out=("CBF",), calibrated=not force_changes,
+                              calibration_fit=fit_rows(result.rows, force_changes))  # fmt: skip
         print(f"study: report {report}")
     return 0

@@ -71,6 +71,51 @@ def test_cli_small_study_writes_table_and_report(tmp_path: Path) -> None:
     assert (out / "subjects.csv").read_text().count("\n") == 3
 
 
+def test_cli_study_with_a_changed_force_response_says_it_is_not_calibrated(tmp_path: Path) -> None:
+    """``--force-response``: the pilots fly it (trust falls faster, so the report's mean
+    trust differs from the published run's), and the report names the change and calls
+    no finding a prediction or a calibration fit."""
+    common = ["study", "--subjects", "2", "--trials", "1", "--servo-hz", "25", "--min-physics-hz", "200",
+              "--workers", "1", "--no-progress", "--seed", "3", "--max-trial-s", "20"]  # fmt: skip
+    assert main([*common, "--out", str(tmp_path / "published")]) == 0
+    assert main([*common, "--out", str(tmp_path / "changed"), "--force-response", "trust_loss_per_s=4",
+                 "--force-response", "compliance_gain=1"]) == 0  # fmt: skip
+
+    def trust(run: str) -> list[float]:
+        with (tmp_path / run / "trials.csv").open() as fh:
+            return [float(r["trust_mean"]) for r in csv.DictReader(fh) if r["condition"] == "PRF"]
+
+    assert trust("changed") != trust("published")
+    report = (tmp_path / "changed" / "report.md").read_text()
+    assert ("- **force response**: changed from the published: trust_loss_per_s 4, compliance_gain 1 "
+            "(not calibrated; CBF is not held out)") in report  # fmt: skip
+    assert report.count("| not calibrated (changed response to force) |") == 7
+    assert "held out (prediction)" not in report and "| calibration conditions |" not in report
+    assert "none of them a prediction." in report
+    assert "changed for this run (not calibrated): trust_loss_per_s 4, compliance_gain 1 | PRF (against N) |" in report
+    published = (tmp_path / "published" / "report.md").read_text()
+    assert "- **force response**: as published (calibrated on PRF)" in published
+
+
+@pytest.mark.parametrize(
+    ("item", "message"),
+    [
+        ("hand_k=1", "ForceResponse has no field 'hand_k'"),
+        ("compliance_gain=much", "could not convert"),
+        ("compliance_gain", "expected NAME=VALUE"),
+    ],
+)
+def test_cli_rejects_a_bad_force_response_change(item: str, message: str) -> None:
+    from companion.errors import ConfigError
+    from sim.study_cli import force_response_changes
+
+    with pytest.raises(ConfigError, match=f"--force-response '{item}': .*{message}"):
+        force_response_changes([item])
+    assert force_response_changes(["compliance_gain=0.5", "trust_loss_per_s=2"]) == {
+        "compliance_gain": 0.5, "trust_loss_per_s": 2.0
+    }
+
+
 def test_trials_are_reproducible_and_force_moves_the_stylus() -> None:
     cfg = StudyConfig(
         subjects=1, trials=1, conditions=(Condition.CBF,), max_trial_s=20.0,
