@@ -185,6 +185,7 @@ def write_report(
     held_out: Sequence[str] = ("CBF",),
     calibration_fit: Sequence[tuple[str, str, str, str]] = (),
     calibrated: bool = True,
+    notice_n: float | None = None,
 ) -> Path:
     """Write ``report.md`` and the figures into ``out_dir``; returns the report's path.
 
@@ -192,7 +193,8 @@ def write_report(
     on them are predictions); ``calibration_fit``: rows (parameter, condition that
     informed it, target, this run) shown apart from the findings; ``calibrated`` False:
     the pilots are not the calibrated ones (a changed response to force), so no finding
-    is a prediction and none rests on calibration alone."""
+    is a prediction and none rests on calibration alone; ``notice_n`` (N): the force the
+    crash table counts as felt (default: the published ``ForceResponse.notice_n``)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     df = rows.copy() if isinstance(rows, pd.DataFrame) else pd.DataFrame(list(rows))
@@ -261,7 +263,7 @@ def write_report(
             ci = f"{rr.ci_low:.3g}-{rr.ci_high:.3g}" if math.isfinite(rr.ci_low) else "n/a"
             rr_txt, p_txt = f"{rr.ratio:.3g}", _fmt(rr.p)
         lines.append(f"| {a} / {b} | {rr_txt} | {ci} | {p_txt} | {pr:.3g} | {lo:.3g}-{hi:.3g} | {pp} |")
-    lines += ["", *crash_anatomy(df, conds)]
+    lines += ["", *crash_anatomy(df, conds, notice_n)]
     lines += ["## Metrics of successful trials (Fig. 4)", "", "![metrics](fig4_metrics.png)", ""]
     header = "| metric | " + " | ".join(f"{c} mean +- sem" for c in conds) + " | F (this run) | p | Tukey p<0.05 | paper F(2,22) | paper p | paper post-hoc |"  # noqa: E501
     lines += [header, "|" + "---|" * (len(conds) + 6)]

@@ -248,6 +248,7 @@ def run(args: argparse.Namespace) -> int:
         report = write_report(result.rows, [c.value for c in conditions], out, setup=setup,
                               calibration=calibration_text(population),
                               held_out=("CBF",), calibrated=not force_changes,
+                              notice_n=population.force_response.notice_n,
                               calibration_fit=fit_rows(result.rows, force_changes))  # fmt: skip
         print(f"study: report {report}")
     return 0

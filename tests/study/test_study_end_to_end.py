@@ -79,7 +79,7 @@ def test_cli_study_with_a_changed_force_response_says_it_is_not_calibrated(tmp_p
               "--workers", "1", "--no-progress", "--seed", "3", "--max-trial-s", "20"]  # fmt: skip
     assert main([*common, "--out", str(tmp_path / "published")]) == 0
     assert main([*common, "--out", str(tmp_path / "changed"), "--force-response", "trust_loss_per_s=4",
-                 "--force-response", "compliance_gain=1"]) == 0  # fmt: skip
+                 "--force-response", "compliance_gain=1", "--force-response", "notice_n=0.5"]) == 0  # fmt: skip
 
     def trust(run: str) -> list[float]:
         with (tmp_path / run / "trials.csv").open() as fh:
@@ -87,14 +87,17 @@ def test_cli_study_with_a_changed_force_response_says_it_is_not_calibrated(tmp_p
 
     assert trust("changed") != trust("published")
     report = (tmp_path / "changed" / "report.md").read_text()
-    assert ("- **force response**: changed from the published: trust_loss_per_s 4, compliance_gain 1 "
-            "(not calibrated; CBF is not held out)") in report  # fmt: skip
+    assert ("- **force response**: changed from the published: trust_loss_per_s 4, compliance_gain 1, "
+            "notice_n 0.5 (not calibrated; CBF is not held out)") in report  # fmt: skip
+    assert "## Crashes" in report and "no force of 0.5 N or more" in report  # the pilots' own threshold
     assert report.count("| not calibrated (changed response to force) |") == 7
     assert "held out (prediction)" not in report and "| calibration conditions |" not in report
     assert "none of them a prediction." in report
-    assert "changed for this run (not calibrated): trust_loss_per_s 4, compliance_gain 1 | PRF (against N) |" in report
+    assert ("changed for this run (not calibrated): trust_loss_per_s 4, compliance_gain 1, notice_n 0.5 | "
+            "PRF (against N) |") in report  # fmt: skip
     published = (tmp_path / "published" / "report.md").read_text()
     assert "- **force response**: as published (calibrated on PRF)" in published
+    assert "no force of 0.25 N or more" in published
 
 
 @pytest.mark.parametrize(
