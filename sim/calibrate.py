@@ -60,6 +60,7 @@ __all__ = [
     "main",
     "published_base",
     "published_force",
+    "with_rectangle_barrier",
 ]
 
 #: The paper's targets (Sec. V).
@@ -107,6 +108,13 @@ def base_population(values: dict[str, float], population: Population | None = No
 def force_population(population: Population, values: dict[str, float]) -> Population:
     """``population`` with some of its force-response values replaced (a stage-2 point)."""
     return replace(population, force_response=population.force_response.with_updates(**values))
+
+
+def with_rectangle_barrier(config: StudyConfig, rectangle_barrier: str) -> StudyConfig:
+    """``config`` with the CBF's box barrier ``rectangle_barrier`` (unchanged if it has it)."""
+    if rectangle_barrier == config.params.cbf.rectangle_barrier:
+        return config
+    return replace(config, params=config.params.with_updates(cbf={"rectangle_barrier": rectangle_barrier}))
 
 
 def base_loss(failures: int) -> float:
@@ -247,9 +255,8 @@ def held_out_failures(
     population = base_population(base)
     out: list[tuple[GridPoint, int]] = []
     for gp in points:
-        config = _config(force_population(population, gp.values), (Condition.CBF,), seed)
-        if rectangle_barrier != config.params.cbf.rectangle_barrier:
-            config = replace(config, params=config.params.with_updates(cbf={"rectangle_barrier": rectangle_barrier}))
+        config = with_rectangle_barrier(_config(force_population(population, gp.values), (Condition.CBF,), seed),
+                                        rectangle_barrier)  # fmt: skip
         fails = run_study(config, executor, progress=False).failures()["CBF"]
         out.append((gp, fails))
         report(f"  held out: force {gp.values}: loss {gp.loss:.3g}; CBF failures {fails}")

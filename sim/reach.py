@@ -37,7 +37,14 @@ from typing import Any
 
 from companion.feedback import Condition
 from companion.params import RECTANGLE_BARRIERS
-from sim.calibrate import base_population, force_loss, force_population, published_base, published_force
+from sim.calibrate import (
+    base_population,
+    force_loss,
+    force_population,
+    published_base,
+    published_force,
+    with_rectangle_barrier,
+)
 from sim.findings import judge_findings
 from sim.pilot import ForceResponse
 from sim.stats import analyse
@@ -153,9 +160,7 @@ def reach(
     ``rectangle_barrier`` is the CBF's box barrier (N and PRF do not depend on it)."""
     if config is None:
         config = StudyConfig(population=base_population(published_base()))
-    config = replace(config, fly_only=(Condition.N,))
-    if rectangle_barrier != config.params.cbf.rectangle_barrier:
-        config = replace(config, params=config.params.with_updates(cbf={"rectangle_barrier": rectangle_barrier}))
+    config = with_rectangle_barrier(replace(config, fly_only=(Condition.N,)), rectangle_barrier)
     base = config.population
     n_rows = run_study(config, executor, progress=False).rows
     report(f"  N: {sum(bool(r['failed']) for r in n_rows)} failures of {len(n_rows)}")

@@ -198,9 +198,9 @@ def run(args: argparse.Namespace) -> int:
             raise ConfigError(f"--pop {item!r}: {exc}") from None
     force_changes = force_response_changes(args.force_response)
     if force_changes:
-        population = population.with_updates(
-            force_response=population.force_response.with_updates(**force_changes)
-        )
+        from sim.calibrate import force_population
+
+        population = force_population(population, force_changes)
     try:
         config = StudyConfig(
             subjects=args.subjects, trials=args.trials, conditions=conditions, map_name=args.map,
