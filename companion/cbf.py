@@ -76,7 +76,7 @@ class FilterStatus(enum.Enum):
     @property
     def safe(self) -> bool:
         """True when ``u`` satisfies every CBF constraint."""
-        return self in (FilterStatus.UNCONSTRAINED, FilterStatus.OPTIMAL)
+        return self is FilterStatus.UNCONSTRAINED or self is FilterStatus.OPTIMAL
 
 
 @dataclass(slots=True)

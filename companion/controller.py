@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -132,7 +133,7 @@ class TeleopController:
 
     def step(
         self,
-        stylus_device: np.ndarray,
+        stylus_device: Sequence[float] | np.ndarray,
         ccw_pressed: bool,
         cw_pressed: bool,
         vehicle: VehicleSample,

@@ -19,6 +19,7 @@ clockwise). u_ref = (v_c - v) / horizon (see :class:`~companion.params.TeleopPar
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import numpy as np
@@ -33,6 +34,7 @@ __all__ = [
     "stylus_to_velocity",
     "world_force_to_device",
     "world_to_body",
+    "world_to_body_floats",
     "yaw_rate_command",
 ]
 
@@ -51,7 +53,8 @@ def _body_to_world(forward: float, right: float, yaw: float) -> tuple[float, flo
     return (c * forward - s * right, s * forward + c * right)
 
 
-def _world_to_body(north: float, east: float, yaw: float) -> tuple[float, float]:
+def world_to_body_floats(north: float, east: float, yaw: float) -> tuple[float, float]:
+    """:func:`world_to_body` on floats: (north, east) -> (forward, right) for yaw (rad)."""
     c, s = math.cos(yaw), math.sin(yaw)
     return (c * north + s * east, -s * north + c * east)
 
@@ -63,10 +66,12 @@ def body_to_world(vector_body: np.ndarray, yaw: float) -> np.ndarray:
 
 def world_to_body(vector_world: np.ndarray, yaw: float) -> np.ndarray:
     """(north, east) -> (forward, right) for the vehicle's yaw (rad)."""
-    return np.array(_world_to_body(float(vector_world[0]), float(vector_world[1]), yaw))
+    return np.array(world_to_body_floats(float(vector_world[0]), float(vector_world[1]), yaw))
 
 
-def stylus_to_velocity(stylus_device: np.ndarray, yaw: float, params: TeleopParams) -> VelocityCommand:
+def stylus_to_velocity(
+    stylus_device: Sequence[float] | np.ndarray, yaw: float, params: TeleopParams
+) -> VelocityCommand:
     """Velocity command (m/s, world) from the stylus position (m, device frame).
 
     Non-finite input gives a zero command flagged ``in_dead_zone=False`` with NaN-free
@@ -113,5 +118,5 @@ def world_force_to_device(force_world: np.ndarray, yaw: float) -> np.ndarray:
 
 def force_world_to_device(north: float, east: float, yaw: float) -> tuple[float, float, float]:
     """:func:`world_force_to_device` on floats: (north, east) N -> (x, y, z) N, device frame."""
-    forward, right = _world_to_body(north, east, yaw)
+    forward, right = world_to_body_floats(north, east, yaw)
     return (right, 0.0, -forward)

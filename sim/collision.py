@@ -137,6 +137,36 @@ def _nearest_kernel(
     return best, bnx, bny, bkind, bidx
 
 
+@njit(cache=True, fastmath=False)
+def _march_kernel(
+    px: float,
+    py: float,
+    dx: float,
+    dy: float,
+    max_range: float,
+    step_cap: float,
+    hit_m: float,
+    max_steps: int,
+    walls: np.ndarray,
+    rects: np.ndarray,
+    circles: np.ndarray,
+    cell_start: np.ndarray,
+    cell_items: np.ndarray,
+    grid: np.ndarray,
+) -> float:
+    """Sphere tracing from (px, py) along the unit (dx, dy): the free distance (m), see
+    :meth:`CollisionMap.march`."""
+    s = 0.0
+    for _ in range(max_steps):
+        d = _nearest_kernel(px + s * dx, py + s * dy, walls, rects, circles, cell_start, cell_items, grid)[0]
+        if d < hit_m:
+            return s
+        s += min(d, step_cap)
+        if s >= max_range:
+            return max_range
+    return min(s, max_range)
+
+
 @dataclass(frozen=True)
 class Hit:
     """A nearest-surface answer: signed distance (m), unit normal (north, east) out of the
@@ -225,6 +255,19 @@ class CollisionMap:
         return _nearest_kernel(
             north, east, self.walls, self.rects, self.circles, self.cell_start, self.cell_items, self.grid
         )
+
+    def march(
+        self, north: float, east: float, d_north: float, d_east: float, max_range: float,
+        step_cap: float, hit_m: float = 0.02, max_steps: int = 32,
+    ) -> float:  # fmt: skip
+        """Free distance (m, at most ``max_range``) from (north, east) along the unit
+        direction (d_north, d_east) by sphere tracing: steps of the nearest distance, at
+        most ``step_cap`` m each, until a surface is within ``hit_m`` m or ``max_steps``
+        steps are taken. One compiled call for the whole march."""
+        return _march_kernel(
+            north, east, d_north, d_east, max_range, step_cap, hit_m, max_steps,
+            self.walls, self.rects, self.circles, self.cell_start, self.cell_items, self.grid,
+        )  # fmt: skip
 
     def nearest(self, north: float, east: float) -> Hit:
         """Nearest surface as a :class:`Hit` (slower than :meth:`query`; for reporting)."""

@@ -253,12 +253,13 @@ from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any, NamedTuple
 
 import numpy as np
+from numba import njit
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
 from companion.maps import Map
 from companion.params import TeleopParams
-from companion.teleop import world_to_body
+from companion.teleop import world_to_body_floats
 from drivers.sim import HandAction, PaperSprings, StylusState
 from sim.collision import CollisionMap
 
@@ -465,18 +466,11 @@ class Scene:
         return float(d), np.array((nx, ny))
 
     def ray(self, p: np.ndarray, direction: np.ndarray, max_range: float = 6.0) -> float:
-        """Free distance (m) from ``p`` along unit ``direction`` to a surface (sphere tracing)."""
-        s = 0.0
-        x, y = float(p[0]), float(p[1])
-        dx, dy = float(direction[0]), float(direction[1])
-        for _ in range(32):
-            d = self.collision.query(x + s * dx, y + s * dy)[0]
-            if d < 0.02:
-                return s
-            s += min(d, self.cutoff)
-            if s >= max_range:
-                return max_range
-        return min(s, max_range)
+        """Free distance (m) from ``p`` along unit ``direction`` to a surface (sphere tracing:
+        steps of at most the cutoff, a hit within 2 cm, 32 steps at most)."""
+        return self.collision.march(
+            float(p[0]), float(p[1]), float(direction[0]), float(direction[1]), float(max_range), self.cutoff
+        )
 
 
 # ------------------------------------------------------------------------------ route
@@ -621,9 +615,23 @@ class Route:
         """Index of the path point nearest ``p`` among indices [lo, hi)."""
         lo = max(0, lo)
         hi = min(len(self.s), max(hi, lo + 1))
-        seg = self.points[lo:hi]
-        d = (seg[:, 0] - p[0]) ** 2 + (seg[:, 1] - p[1]) ** 2
-        return lo + int(np.argmin(d))
+        return int(_nearest_index(self.points, lo, hi, float(p[0]), float(p[1])))
+
+
+@njit(cache=True, fastmath=False)
+def _nearest_index(points: np.ndarray, lo: int, hi: int, px: float, py: float) -> int:
+    """The index in [lo, hi) of the row of ``points`` (n, 2) nearest (px, py), the first
+    on a tie (as ``np.argmin`` of the squared distances)."""
+    best = lo
+    best_d = np.inf
+    for i in range(lo, hi):
+        dx = points[i, 0] - px
+        dy = points[i, 1] - py
+        d = dx * dx + dy * dy
+        if d < best_d:
+            best_d = d
+            best = i
+    return best
 
 
 def _gaussian_smooth(x: np.ndarray, sigma_samples: float) -> np.ndarray:
@@ -707,7 +715,7 @@ class Pilot:
         self.t0: float | None = None
         self.next_update = 0.0
         self.intent = np.zeros(2)  # (x right, z towards operator) m, device frame
-        self.noise_p = np.zeros(2)
+        self.noise_p = (0.0, 0.0)  # the perceived position's noise (m, north, east)
         self.buffer: deque[tuple[float, np.ndarray, np.ndarray, float, int]] = deque(maxlen=256)
         self.progress = 0
         self.lapse_until = -1.0
@@ -736,18 +744,21 @@ class Pilot:
         p = self.params
         obs = self.observe()
         a = self._noise_decay
-        v = obs.velocity[:2]
-        vn, ve = float(v[0]), float(v[1])
+        vn, ve = float(obs.velocity[0]), float(obs.velocity[1])
         speed = math.hypot(vn, ve)
-        z = self.rng.standard_normal(4)
+        z0, z1, z2, z3 = self.rng.standard_normal(4).tolist()
         # out of the camera's 90 deg field of view: motion not seen, position less certain
         in_view = speed < 0.2 or (math.cos(obs.yaw) * vn + math.sin(obs.yaw) * ve) >= _COS45 * speed
         sigma = (
             p.pos_noise_m * (1.0 if in_view else 3.0) * self._noise_gain * (1.0 + p.distraction_gain * self.distraction)
         )
-        self.noise_p = a * self.noise_p + sigma * z[:2]
+        # the position noise is a first-order (AR(1)) process; Python floats, for speed
+        noise_n, noise_e = self.noise_p
+        noise_n, noise_e = a * noise_n + sigma * z0, a * noise_e + sigma * z1
+        self.noise_p = (noise_n, noise_e)
         sv = p.vel_noise * speed + 0.05
-        self.buffer.append((t, obs.position[:2] + self.noise_p, v + sv * z[2:], obs.yaw, obs.next_target))
+        seen = np.array((float(obs.position[0]) + noise_n, float(obs.position[1]) + noise_e))
+        self.buffer.append((t, seen, np.array((vn + sv * z2, ve + sv * z3)), obs.yaw, obs.next_target))
         target_time = t - p.reaction_s + 1e-9
         buf = self.buffer
         while len(buf) > 1 and buf[1][0] <= target_time:
@@ -853,21 +864,21 @@ class Pilot:
     def _stylus_for(self, v_world: np.ndarray, yaw: float) -> np.ndarray:
         """Intended stylus (x, z) in m for a velocity command (m/s, world), with motor noise."""
         tp = self.teleop
-        body = world_to_body(v_world, yaw)
-        speed = math.hypot(float(body[0]), float(body[1]))
-        if speed < 0.05:
+        # on Python floats: the same arithmetic as on (2,) arrays, without their overhead
+        body_f, body_r = world_to_body_floats(float(v_world[0]), float(v_world[1]), yaw)
+        norm = math.hypot(body_f, body_r)
+        if norm < 0.05:
             return np.zeros(2)
-        speed = min(speed, tp.max_speed)
+        speed = min(norm, tp.max_speed)
         radius = tp.dead_zone_m + speed * tp.gain_m_per_mps
         # the pilot has learnt to push against the device's light centring spring
         # (with the hand's stiffness of the moment: the pilot knows its own effort)
         k = self.hand_stiffness
         radius *= (k + self.springs.centring_stiffness) / k
-        unit = body / math.hypot(float(body[0]), float(body[1]))
-        forward, right = unit * radius
-        intent = np.array((right, -forward))
-        intent += self.params.motor_noise * radius * self.rng.standard_normal(2)
-        return intent
+        forward, right = body_f / norm * radius, body_r / norm * radius
+        noise = self.params.motor_noise * radius
+        z_right, z_forward = self.rng.standard_normal(2).tolist()
+        return np.array((right + noise * z_right, -forward + noise * z_forward))
 
     # -- the Operator protocol
     def respond_to_force(self, state: StylusState) -> None:

@@ -57,6 +57,7 @@ trial), so results do not depend on the executor or the number of workers.
 from __future__ import annotations
 
 import csv
+import gc
 import math
 import os
 import time
@@ -270,6 +271,10 @@ def physics_substeps(servo_hz: float, min_physics_hz: float = MIN_PHYSICS_HZ) ->
     return max(1, math.ceil(min_physics_hz / servo_hz - 1e-9))
 
 
+#: the setpoint while disengaged (Setpoint is frozen: one object serves every trial)
+_HOVER = Setpoint.velocity_ned(0.0, 0.0, 0.0, 0.0)
+
+
 class _VehicleView:
     """The observation the pilot's eyes get: the emulated vehicle's true state (read when
     the pilot looks, i.e. at its visual updates) and the next target the display shows."""
@@ -331,7 +336,7 @@ def run_trial(spec: TrialSpec) -> TrialResult:
             v_n, v_e, _, v_vn, v_ve, _ = vehicle.kinematics()
             pos = np.array((v_n, v_e))
             vel = np.array((v_vn, v_ve))
-            out = controller.step(np.asarray(ds.position), bool(ds.buttons & 1), bool(ds.buttons & 2),
+            out = controller.step(ds.position, bool(ds.buttons & 1), bool(ds.buttons & 2),
                                   VehicleSample(pos, vel, vehicle.yaw), stylus_velocity=ds.velocity,
                                   period_s=servo_dt, applied_force=ds.force,
                                   max_force_step=max_force_step)  # fmt: skip
@@ -359,7 +364,7 @@ def run_trial(spec: TrialSpec) -> TrialResult:
                 force_ticks += 1
             else:
                 device.command_force(zero3)
-                vehicle.set_setpoint(Setpoint.velocity_ned(0.0, 0.0, 0.0, 0.0))
+                vehicle.set_setpoint(_HOVER)
             for _sub in range(substeps):
                 vehicle.step(dt_phys)
                 if t_start is not None:
@@ -461,6 +466,20 @@ def _warm(map_name: str) -> None:
     _context(map_name)
 
 
+_imports_frozen = False
+
+
+def _freeze_imports() -> None:
+    """Move every object alive now (the imported modules: numba's and scipy's are large)
+    out of the cyclic garbage collector's reach, once per worker process. Each collection
+    of the oldest generation would otherwise walk them all again, about 8 % of a trial's
+    time. Called before the first trial, so no trial's garbage is frozen with them."""
+    global _imports_frozen
+    if not _imports_frozen:
+        gc.freeze()
+        _imports_frozen = True
+
+
 class LocalExecutor:
     """A pool of local processes (``workers``, default: the CPU count)."""
 
@@ -470,7 +489,7 @@ class LocalExecutor:
 
     def run(self, fn: Callable[[TrialSpec], TrialResult], specs: Sequence[TrialSpec]) -> Iterator[TrialResult]:
         if self._pool is None:
-            self._pool = ProcessPoolExecutor(max_workers=self.workers)
+            self._pool = ProcessPoolExecutor(max_workers=self.workers, initializer=_freeze_imports)
         pool = self._pool
         # longest-first is not known in advance; submit with a bounded window
         pending: set[Future[TrialResult]] = set()
@@ -497,6 +516,7 @@ class LocalExecutor:
 
 
 def _run_chunk(fn: Callable[[TrialSpec], TrialResult], specs: Sequence[TrialSpec]) -> list[TrialResult]:
+    _freeze_imports()
     return [fn(s) for s in specs]
 
 

@@ -698,9 +698,12 @@ class Vehicle:
     def _apply_setpoint(self, value: Setpoint) -> None:
         self._setpoint = value
         self._active = value
-        self._sp[0:9] = array("d", (*value.position, *value.velocity, *value.acceleration))
-        self._sp[9] = value.yaw
-        self._sp[10] = value.yaw_rate
+        sp = self._sp  # element stores: no temporary array (this runs at the servo rate)
+        sp[0], sp[1], sp[2] = value.position
+        sp[3], sp[4], sp[5] = value.velocity
+        sp[6], sp[7], sp[8] = value.acceleration
+        sp[9] = value.yaw
+        sp[10] = value.yaw_rate
 
     def set_estimate_error(self, position: tuple[float, float, float], velocity: tuple[float, float, float]) -> None:
         """The state estimate's error (estimate - truth; map frame, m and m/s) that the

@@ -96,3 +96,42 @@ def test_open_space_has_only_walls() -> None:
     col = CollisionMap(geo_walls_only, cutoff=1.0)
     assert col.nearest(1.0, 6.0).distance == pytest.approx(1.0)
     assert col.nearest(1.0, 6.0).kind == "wall"
+
+
+def _march_by_queries(col: CollisionMap, north: float, east: float, dn: float, de: float, max_range: float) -> float:
+    """The sphere tracing of CollisionMap.march, one Python-level query per step."""
+    s = 0.0
+    for _ in range(32):
+        d = col.query(north + s * dn, east + s * de)[0]
+        if d < 0.02:
+            return s
+        s += min(d, col.cutoff)
+        if s >= max_range:
+            return max_range
+    return min(s, max_range)
+
+
+@pytest.mark.parametrize("name", sorted(MAPS))
+def test_march_equals_a_march_of_single_queries(name: str) -> None:
+    col = COLLIDERS[name]
+    lo_n, hi_n, lo_e, hi_e = _bounds(MAPS[name])
+    rng = np.random.default_rng(11)
+    for _ in range(300):
+        north, east = rng.uniform(lo_n, hi_n), rng.uniform(lo_e, hi_e)
+        angle = rng.uniform(-math.pi, math.pi)
+        dn, de = math.cos(angle), math.sin(angle)
+        max_range = float(rng.choice([1.0, 3.0, 6.0, 20.0]))
+        # bit for bit: the compiled march is the same arithmetic as the Python one
+        assert col.march(north, east, dn, de, max_range, col.cutoff) == _march_by_queries(
+            col, north, east, dn, de, max_range
+        )
+
+
+def test_march_hand_checked_on_the_hallway() -> None:
+    col = COLLIDERS["paper_hallway"]
+    # from (4.0, 1.0) east: the west divider's west face is at east = 2.0 (1 m)
+    assert col.march(4.0, 1.0, 0.0, 1.0, 6.0, col.cutoff) == pytest.approx(1.0, abs=0.02)
+    # a short range ends the march at the range
+    assert col.march(4.0, 1.0, 0.0, 1.0, 0.5, col.cutoff) == 0.5
+    # starting inside an obstacle: distance 0 at once
+    assert col.march(5.0, 6.25, 1.0, 0.0, 6.0, col.cutoff) == 0.0

@@ -156,7 +156,7 @@ def test_distraction_scales_the_perception_noise(hallway) -> None:  # type: igno
         pilot.rng = np.random.default_rng(7)
         pilot._perceive(0.0)
     # the same draws, 2.5 x the innovation (the first step of the OU noise is the innovation)
-    np.testing.assert_allclose(b.noise_p, 2.5 * a.noise_p, rtol=1e-12)
+    np.testing.assert_allclose(b.noise_p, 2.5 * np.asarray(a.noise_p), rtol=1e-12)
 
 
 def test_no_force_means_no_response_so_condition_n_is_the_base_pilot(hallway) -> None:  # type: ignore[no-untyped-def]

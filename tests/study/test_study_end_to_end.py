@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import csv
+import gc
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -12,6 +14,7 @@ from companion.feedback import Condition
 from sim.study import (
     CALIBRATED_PHYSICS_HZ,
     CALIBRATED_SERVO_HZ,
+    LocalExecutor,
     SerialExecutor,
     StudyConfig,
     latin_square,
@@ -159,3 +162,18 @@ def test_executors_agree() -> None:
     finally:
         ex.close()
     assert remote.rows == serial.rows and remote.workers == 2
+
+
+def _frozen_objects(_: Any) -> int:
+    return gc.get_freeze_count()
+
+
+def test_local_workers_freeze_the_imported_objects_before_any_trial() -> None:
+    """The pool's workers move the imported modules out of the collector's reach (a worker
+    that did not would report 0 frozen objects), so trials run without re-walking them."""
+    ex = LocalExecutor(2)
+    try:
+        counts = list(ex.run(_frozen_objects, [None] * 4))  # type: ignore[list-item, arg-type]
+    finally:
+        ex.close()
+    assert len(counts) == 4 and min(counts) > 10_000

@@ -54,6 +54,24 @@ def test_speed_profile_respects_preference_targets_and_braking(hallway_route: tu
     assert dv2.min() >= -2 * 1.5 - 1e-9  # never brakes harder than a_dec
 
 
+def test_route_projection_is_the_first_nearest_point_in_the_window(hallway_route: tuple[Route, Scene]) -> None:
+    route, _ = hallway_route
+    rng = np.random.default_rng(5)
+    n = len(route.s)
+    for _ in range(200):
+        lo = int(rng.integers(-20, n))
+        hi = lo + int(rng.integers(-5, 80))
+        p = route.points[int(rng.integers(0, n))] + rng.normal(0.0, 0.3, 2)
+        a, b = max(0, lo), min(n, max(hi, max(0, lo) + 1))
+        seg = route.points[a:b]
+        expected = a + int(np.argmin((seg[:, 0] - p[0]) ** 2 + (seg[:, 1] - p[1]) ** 2))
+        assert route.project(p, lo, hi) == expected
+    # hand-checked: a point on the path projects onto itself; a tie goes to the first
+    assert route.project(route.points[40], 0, n) == 40
+    doubled = Route(np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 0.0]]), np.array([0.0, 1.0, 1.0]), (2,), np.zeros(3))
+    assert doubled.project(np.array([1.0, 0.1]), 0, 3) == 1
+
+
 def test_scene_ray_and_nearest(hallway_route: tuple[Route, Scene]) -> None:
     _, scene = hallway_route
     p = np.array([1.0, 1.0])
