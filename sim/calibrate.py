@@ -28,6 +28,9 @@ failures beside each point's loss: how far the prediction depends on parameters 
 calibration conditions cannot tell apart (the stage-2 grid is flat within the noise).
 ``--rectangle-barrier distance`` flies those CBF runs with the signed-distance box barrier
 instead of the paper's super-ellipse (a diagnosis: see the README's study section).
+``--trust-carryover C`` runs stage 2 (and ``--held-out``) with the pilots' trust carried
+from trial to trial within each block (``ForceResponse.trust_carryover``; published 0):
+a diagnosis of that mechanism, which then reports "differs".
 """
 
 from __future__ import annotations
@@ -224,9 +227,12 @@ def calibrate_force(
     quick: bool = False,
     seed: int = 0,
     report: Callable[[str], None] = print,
+    fixed: Mapping[str, float] | None = None,
 ) -> tuple[dict[str, float], list[GridPoint]]:
-    """Stage 2 (condition PRF, against N with the same subjects): chosen values and grid."""
-    population = base_population(base)
+    """Stage 2 (condition PRF, against N with the same subjects): chosen values and grid.
+    ``fixed``: force-response values held at other than the published ones at every point
+    (e.g. ``trust_carryover``; a diagnosis, not the published calibration)."""
+    population = force_population(base_population(base), dict(fixed or {}))
     n_rows = run_study(_config(population, (Condition.N,), seed), executor, progress=False).rows
     points: list[GridPoint] = []
     for values in _grid(FORCE_GRID, published_force(), quick):
@@ -248,11 +254,13 @@ def held_out_failures(
     seed: int = 0,
     rectangle_barrier: str = "super_ellipse",
     report: Callable[[str], None] = print,
+    fixed: Mapping[str, float] | None = None,
 ) -> list[tuple[GridPoint, int]]:
     """After the choice: CBF's failures (of subjects x trials) at each stage-2 point, with
     the CBF's box barrier ``rectangle_barrier`` (the paper's super-ellipse by default;
-    N and PRF, which the choice rests on, do not depend on it)."""
-    population = base_population(base)
+    N and PRF, which the choice rests on, do not depend on it) and the stage's ``fixed``
+    force-response values."""
+    population = force_population(base_population(base), dict(fixed or {}))
     out: list[tuple[GridPoint, int]] = []
     for gp in points:
         config = with_rectangle_barrier(_config(force_population(population, gp.values), (Condition.CBF,), seed),
@@ -274,9 +282,18 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="after stage 2, fly CBF at every stage-2 point (the prediction's spread)")
     ap.add_argument("--rectangle-barrier", choices=RECTANGLE_BARRIERS, default="super_ellipse",
                     help="the CBF box barrier of the --held-out runs (default: the paper's super-ellipse)")  # fmt: skip
+    ap.add_argument("--trust-carryover", type=float, default=None, metavar="C",
+                    help="stage 2 and --held-out with trust carried from trial to trial (0-1; a diagnosis "
+                         "when it is not the published value)")  # fmt: skip
     args = ap.parse_args(argv)
     if args.held_out and args.stage == "base":
         ap.error("--held-out needs stage 2 (--stage force or both)")
+    fixed: dict[str, float] = {}
+    if args.trust_carryover is not None:
+        if not (0.0 <= args.trust_carryover <= 1.0):
+            ap.error(f"--trust-carryover must be in [0, 1], got {args.trust_carryover}")
+        if args.trust_carryover != ForceResponse().trust_carryover:
+            fixed["trust_carryover"] = args.trust_carryover
     executor = LocalExecutor(args.workers)
     t0 = time.perf_counter()
     reproduced = True
@@ -289,16 +306,17 @@ def main(argv: Sequence[str] | None = None) -> int:
             reproduced &= same
             print(f"  chosen {base}; published {published_base()}: {'reproduced' if same else 'DIFFERENT'}")
         if args.stage in ("force", "both"):
-            print("stage 2, response to force, on condition PRF (target: 25 failures of 96, PRF vs N as the paper)")
-            force, points = calibrate_force(executor, base, quick=args.quick, seed=args.seed)
-            same = force == published_force()
+            print("stage 2, response to force, on condition PRF (target: 25 failures of 96, PRF vs N as the paper)"
+                  + (f"; held at {fixed}, not the published values: a diagnosis" if fixed else ""))  # fmt: skip
+            force, points = calibrate_force(executor, base, quick=args.quick, seed=args.seed, fixed=fixed)
+            same = force == published_force() and not fixed
             reproduced &= same
             print(f"  chosen {force}; published {published_force()}: {'reproduced' if same else 'DIFFERENT'}")
             if args.held_out:
                 print("held out, after the choice: condition CBF at every stage-2 point (the paper: 3 of 96), "
                       f"box barrier {args.rectangle_barrier}")
                 spread = held_out_failures(executor, base, points, seed=args.seed,
-                                           rectangle_barrier=args.rectangle_barrier)  # fmt: skip
+                                           rectangle_barrier=args.rectangle_barrier, fixed=fixed)  # fmt: skip
                 fails = [f for _, f in spread]
                 print(f"  CBF failures {min(fails)}-{max(fails)} over {len(fails)} points")
     finally:

@@ -136,6 +136,16 @@ no force (condition N) none of them acts, so condition N is the base pilot uncha
   concurrent task, in UAV control too (Dixon & Wickens 2006, Human Factors 48:474; Dixon
   et al. 2007, Human Factors 49:564); tactile cues capture attention (Spence & Ho 2008,
   IEEE Trans Haptics 1:121).
+- **Trust carried from trial to trial** (``trust_carryover``, 0 = off, the published
+  value): a subject flies a condition's trials in one block, with the same device, and
+  trust is learnt over them rather than renewed at each trial. With ``trust_carryover``
+  = c a trial starts at ``trust_initial + c (T_prev - trust_initial)``, T_prev the trust
+  the subject's previous trial of that block ended with (the first trial of a block
+  starts at ``trust_initial``). Lee & Moray (1992, Ergonomics 35:1243) fitted trust in
+  an automated plant as a time series in which each trial's trust follows the previous
+  trial's and the automation's performance; Hoff & Bashir (2015, Human Factors 57:407)
+  call this learnt, dynamic trust. :func:`sim.study.run_block` applies it: a block's
+  trials then run in order, in one process.
 
 Calibration (``python -m sim.calibrate``: 12 subjects x 8 trials, seed 0, the paper's
 map, servo 100 Hz / physics 200 Hz, the study's default rates, and its rendering: the
@@ -308,14 +318,18 @@ class ForceResponse:
     explain_horizon_s: float = 3.0
     distraction_gain: float = 3.0
     distraction_tau_s: float = 0.5
+    trust_carryover: float = 0.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
             v = getattr(self, f.name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0.0):
                 raise ValueError(f"ForceResponse.{f.name}: must be a finite number >= 0, got {v!r}")
-        if self.trust_initial > 1.0 or self.correction_gain > 1.5 or self.compliance_gain > 1.5:
-            raise ValueError("ForceResponse: trust_initial must be <= 1, correction_gain and compliance_gain <= 1.5")
+        if max(self.trust_initial, self.trust_carryover) > 1.0 or max(self.correction_gain, self.compliance_gain) > 1.5:
+            raise ValueError(
+                "ForceResponse: trust_initial and trust_carryover must be <= 1, "
+                "correction_gain and compliance_gain <= 1.5"
+            )
         for name in ("cocontraction_ref_n", "cocontraction_rise_s", "cocontraction_relax_s", "expectation_tau_s",
                      "correction_build_s", "distraction_tau_s"):  # fmt: skip
             if getattr(self, name) <= 0.0:
@@ -374,6 +388,9 @@ class PilotParams:
         _FR.distraction_gain
     )  # 1: extra perception noise (fraction) while a needless cue holds attention
     distraction_tau_s: float = _FR.distraction_tau_s  # s: attention returns to the view after a needless cue
+    trust_carryover: float = (
+        _FR.trust_carryover
+    )  # 1: a trial starts at the trust the subject's previous trial of its condition ended with; 0: at trust_initial
 
     def as_dict(self) -> dict[str, float]:
         return {k: float(v) for k, v in asdict(self).items()}

@@ -51,7 +51,9 @@ section).
 Trials run in parallel through a pluggable :class:`TrialExecutor`: local processes by
 default (:class:`LocalExecutor`), :class:`SerialExecutor`, or :class:`RayExecutor`
 (optional ``ray`` extra). Each trial's seed is derived from (seed, subject, condition,
-trial), so results do not depend on the executor or the number of workers.
+trial), so results do not depend on the executor or the number of workers. When the
+pilots carry trust from trial to trial (``trust_carryover`` > 0), the unit of work is a
+subject's block of one condition (:func:`run_block`), its trials flown in order.
 """
 
 from __future__ import annotations
@@ -64,9 +66,9 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Protocol, TypeVar
 
 import numpy as np
 
@@ -94,6 +96,7 @@ __all__ = [
     "latin_square",
     "make_executor",
     "physics_substeps",
+    "run_block",
     "run_study",
     "run_trial",
     "study_params",
@@ -271,6 +274,9 @@ def physics_substeps(servo_hz: float, min_physics_hz: float = MIN_PHYSICS_HZ) ->
     return max(1, math.ceil(min_physics_hz / servo_hz - 1e-9))
 
 
+_T = TypeVar("_T")
+_R = TypeVar("_R")
+
 #: the setpoint while disengaged (Setpoint is frozen: one object serves every trial)
 _HOVER = Setpoint.velocity_ned(0.0, 0.0, 0.0, 0.0)
 
@@ -438,13 +444,42 @@ def run_trial(spec: TrialSpec) -> TrialResult:
     return TrialResult(row, traj if spec.keep_trajectory else None)
 
 
+def run_block(specs: Sequence[TrialSpec]) -> list[TrialResult]:
+    """Fly one subject's block of one condition, its trials in order, with the pilot's
+    trust carried from trial to trial (``PilotParams.trust_carryover`` = c): each trial
+    after the first starts at ``trust_initial + c (T_prev - trust_initial)``, T_prev the
+    trust the previous trial ended with."""
+    ordered = sorted(specs, key=lambda sp: sp.trial)
+    if len({(sp.subject, sp.condition, sp.block) for sp in ordered}) > 1:
+        raise ValueError("run_block: the specs must be one subject's block of one condition")
+    results: list[TrialResult] = []
+    for sp in ordered:
+        p = sp.pilot
+        if results and p.trust_carryover > 0.0:
+            previous = float(results[-1].row["trust_end"])
+            start = p.trust_initial + p.trust_carryover * (previous - p.trust_initial)
+            sp = replace(sp, pilot=replace(p, trust_initial=min(1.0, max(0.0, start))))
+        results.append(run_trial(sp))
+    return results
+
+
+def _blocks(specs: Sequence[TrialSpec]) -> list[list[TrialSpec]]:
+    """The specs grouped by (subject, block), in protocol order."""
+    blocks: dict[tuple[int, int], list[TrialSpec]] = {}
+    for sp in specs:
+        blocks.setdefault((sp.subject, sp.block), []).append(sp)
+    return list(blocks.values())
+
+
 # ------------------------------------------------------------------------ executors
 class TrialExecutor(Protocol):
     """Runs trials, yielding results as they complete (any order)."""
 
     workers: int
 
-    def run(self, fn: Callable[[TrialSpec], TrialResult], specs: Sequence[TrialSpec]) -> Iterator[TrialResult]: ...
+    def run(self, fn: Callable[[_T], _R], specs: Sequence[_T]) -> Iterator[_R]:
+        """``fn`` of each item (a trial's spec, or a block's specs), yielded as done."""
+        ...
 
     def close(self) -> None: ...
 
@@ -454,7 +489,7 @@ class SerialExecutor:
 
     workers = 1
 
-    def run(self, fn: Callable[[TrialSpec], TrialResult], specs: Sequence[TrialSpec]) -> Iterator[TrialResult]:
+    def run(self, fn: Callable[[_T], _R], specs: Sequence[_T]) -> Iterator[_R]:
         for s in specs:
             yield fn(s)
 
@@ -487,12 +522,12 @@ class LocalExecutor:
         self.workers = int(workers or os.cpu_count() or 1)
         self._pool: ProcessPoolExecutor | None = None
 
-    def run(self, fn: Callable[[TrialSpec], TrialResult], specs: Sequence[TrialSpec]) -> Iterator[TrialResult]:
+    def run(self, fn: Callable[[_T], _R], specs: Sequence[_T]) -> Iterator[_R]:
         if self._pool is None:
             self._pool = ProcessPoolExecutor(max_workers=self.workers, initializer=_freeze_imports)
         pool = self._pool
         # longest-first is not known in advance; submit with a bounded window
-        pending: set[Future[TrialResult]] = set()
+        pending: set[Future[_R]] = set()
         it = iter(specs)
         window = 4 * self.workers
         exhausted = False
@@ -515,7 +550,7 @@ class LocalExecutor:
             self._pool = None
 
 
-def _run_chunk(fn: Callable[[TrialSpec], TrialResult], specs: Sequence[TrialSpec]) -> list[TrialResult]:
+def _run_chunk(fn: Callable[[_T], _R], specs: Sequence[_T]) -> list[_R]:
     _freeze_imports()
     return [fn(s) for s in specs]
 
@@ -547,7 +582,7 @@ class RayExecutor:
             self._started = True
         self.workers = int(ray.cluster_resources().get("CPU", 1))
 
-    def run(self, fn: Callable[[TrialSpec], TrialResult], specs: Sequence[TrialSpec]) -> Iterator[TrialResult]:
+    def run(self, fn: Callable[[_T], _R], specs: Sequence[_T]) -> Iterator[_R]:
         ray = self._ray
         chunk = self.chunk or max(1, min(16, math.ceil(len(specs) / (4 * self.workers))))
         remote = ray.remote(num_cpus=1)(_run_chunk)
@@ -648,7 +683,12 @@ def run_study(
     t0 = time.perf_counter()
     results: list[TrialResult] = []
     try:
-        for res in ex.run(run_trial, specs):
+        stream: Iterator[TrialResult]
+        if any(sp.pilot.trust_carryover > 0.0 for sp in specs):  # trials in order within each block
+            stream = (res for block in ex.run(run_block, _blocks(specs)) for res in block)
+        else:
+            stream = ex.run(run_trial, specs)
+        for res in stream:
             results.append(res)
             if bar is not None:
                 bar.update(1)

@@ -189,3 +189,36 @@ def test_the_held_out_spread_needs_stage_two(capsys: pytest.CaptureFixture[str])
     with pytest.raises(SystemExit):
         main(["--stage", "base", "--held-out"])
     assert "--held-out needs stage 2" in capsys.readouterr().err
+
+
+def test_stage_two_can_hold_the_trust_carryover(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--trust-carryover C`` (a diagnosis): every stage-2 and held-out population carries
+    trust at C and the grid is otherwise the same; small studies here, the configs captured."""
+    small = StudyConfig(subjects=1, trials=2, max_trial_s=8.0)
+    monkeypatch.setattr(
+        sim.calibrate, "_config",
+        lambda pop, conds, seed: replace(small, population=pop, seed=seed, fly_only=conds),
+    )  # fmt: skip
+    flown: list[StudyConfig] = []
+    real_run_study = sim.calibrate.run_study
+
+    def recording(config: StudyConfig, *args: Any, **kwargs: Any) -> Any:
+        flown.append(config)
+        return real_run_study(config, *args, **kwargs)
+
+    monkeypatch.setattr(sim.calibrate, "run_study", recording)
+    monkeypatch.setattr(sim.calibrate, "FORCE_GRID", {"compliance_gain": (0.25,), "distraction_gain": (3.0,)})
+    ex = LocalExecutor(1)
+    try:
+        _, points = calibrate_force(ex, published_base(), report=lambda _: None, fixed={"trust_carryover": 1.0})
+        held_out_failures(ex, published_base(), points, report=lambda _: None, fixed={"trust_carryover": 1.0})
+    finally:
+        ex.close()
+    assert len(flown) == 3  # N, PRF at the one grid point, CBF after it
+    assert all(c.population.force_response.trust_carryover == 1.0 for c in flown)
+
+
+def test_a_bad_trust_carryover_is_refused(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["--stage", "force", "--trust-carryover", "1.5"])
+    assert "--trust-carryover must be in [0, 1], got 1.5" in capsys.readouterr().err

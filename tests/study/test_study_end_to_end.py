@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import gc
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -11,6 +12,8 @@ import pytest
 
 from companion.cli import main
 from companion.feedback import Condition
+from sim.calibrate import force_population
+from sim.pilot import ForceResponse, Population
 from sim.study import (
     CALIBRATED_PHYSICS_HZ,
     CALIBRATED_SERVO_HZ,
@@ -19,6 +22,7 @@ from sim.study import (
     StudyConfig,
     latin_square,
     physics_substeps,
+    run_block,
     run_study,
     run_trial,
     trial_specs,
@@ -177,3 +181,44 @@ def test_local_workers_freeze_the_imported_objects_before_any_trial() -> None:
     finally:
         ex.close()
     assert len(counts) == 4 and min(counts) > 10_000
+
+
+def _carry_config(carryover: float) -> StudyConfig:
+    population = force_population(Population(), {"trust_carryover": carryover})
+    return StudyConfig(
+        subjects=1, trials=3, conditions=(Condition.PRF,), max_trial_s=12.0,
+        servo_hz=SERVO_HZ, min_physics_hz=PHYSICS_HZ, population=population,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("carryover", [1.0, 0.5])
+def test_trust_is_carried_from_trial_to_trial_within_a_block(carryover: float) -> None:
+    """Each trial after a block's first starts at trust_initial + c (T_prev - trust_initial):
+    the carried run's trial k equals trial k flown alone from that trust."""
+    cfg = _carry_config(carryover)
+    rows = run_study(cfg, SerialExecutor(), progress=False).rows
+    specs = trial_specs(cfg)
+    assert [r["trial"] for r in rows] == [0, 1, 2]
+    assert rows[0] == run_trial(specs[0]).row  # the first trial starts at trust_initial (1)
+    assert rows[0]["trust_end"] < 1.0  # PRF's cue lowered the trust the next trial inherits
+    for k in (1, 2):
+        start = 1.0 + carryover * (rows[k - 1]["trust_end"] - 1.0)
+        alone = replace(specs[k], pilot=replace(specs[k].pilot, trust_initial=start))
+        assert rows[k] == run_trial(alone).row
+        assert rows[k] != run_trial(specs[k]).row  # without the carry the trial differs
+    # the local pool runs the blocks (in order inside each) and gives the same table
+    assert run_study(cfg, progress=False).rows == rows
+
+
+def test_without_carryover_trials_are_independent() -> None:
+    cfg = _carry_config(0.0)
+    specs = trial_specs(cfg)
+    assert [r.row for r in run_block(specs)] == [run_trial(sp).row for sp in specs]
+
+
+def test_trust_carryover_is_validated_and_a_block_is_one_subject_and_condition() -> None:
+    with pytest.raises(ValueError, match="trust_carryover"):
+        ForceResponse(trust_carryover=1.5)
+    cfg = StudyConfig(subjects=2, trials=1, conditions=(Condition.PRF,), max_trial_s=2.0)
+    with pytest.raises(ValueError, match="one subject's block"):
+        run_block(trial_specs(cfg))
