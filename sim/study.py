@@ -457,8 +457,9 @@ def run_block(specs: Sequence[TrialSpec]) -> list[TrialResult]:
         p = sp.pilot
         if results and p.trust_carryover > 0.0:
             previous = float(results[-1].row["trust_end"])
+            # in [0, 1]: a convex combination of two trusts, with carryover in [0, 1]
             start = p.trust_initial + p.trust_carryover * (previous - p.trust_initial)
-            sp = replace(sp, pilot=replace(p, trust_initial=min(1.0, max(0.0, start))))
+            sp = replace(sp, pilot=replace(p, trust_initial=start))
         results.append(run_trial(sp))
     return results
 

@@ -154,10 +154,9 @@ def test_the_held_out_spread_flies_cbf_at_each_point_after_the_choice(monkeypatc
     assert len(lines) == 2 and all("held out" in line and "CBF failures" in line for line in lines)
 
 
-def test_the_held_out_spread_can_fly_the_distance_barrier(monkeypatch: pytest.MonkeyPatch) -> None:
-    """``--held-out --rectangle-barrier distance``: the same CBF runs with the box barrier
-    replaced, and nothing else (the configs flown are captured; small studies here)."""
-    small = StudyConfig(subjects=2, trials=1, max_trial_s=15.0)
+def _fly_small_and_record(monkeypatch: pytest.MonkeyPatch, small: StudyConfig) -> list[StudyConfig]:
+    """Make the calibration fly ``small`` studies (its population, seed and conditions
+    kept) and return the list that will hold every config it flies, in order."""
     monkeypatch.setattr(
         sim.calibrate, "_config",
         lambda pop, conds, seed: replace(small, population=pop, seed=seed, fly_only=conds),
@@ -170,6 +169,13 @@ def test_the_held_out_spread_can_fly_the_distance_barrier(monkeypatch: pytest.Mo
         return real_run_study(config, *args, **kwargs)
 
     monkeypatch.setattr(sim.calibrate, "run_study", recording)
+    return flown
+
+
+def test_the_held_out_spread_can_fly_the_distance_barrier(monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--held-out --rectangle-barrier distance``: the same CBF runs with the box barrier
+    replaced, and nothing else (the configs flown are captured; small studies here)."""
+    flown = _fly_small_and_record(monkeypatch, StudyConfig(subjects=2, trials=1, max_trial_s=15.0))
     point = GridPoint({"compliance_gain": 1.0, "distraction_gain": 3.0}, 1.0, "")
     ex = LocalExecutor(1)
     try:
@@ -194,19 +200,7 @@ def test_the_held_out_spread_needs_stage_two(capsys: pytest.CaptureFixture[str])
 def test_stage_two_can_hold_the_trust_carryover(monkeypatch: pytest.MonkeyPatch) -> None:
     """``--trust-carryover C`` (a diagnosis): every stage-2 and held-out population carries
     trust at C and the grid is otherwise the same; small studies here, the configs captured."""
-    small = StudyConfig(subjects=1, trials=2, max_trial_s=8.0)
-    monkeypatch.setattr(
-        sim.calibrate, "_config",
-        lambda pop, conds, seed: replace(small, population=pop, seed=seed, fly_only=conds),
-    )  # fmt: skip
-    flown: list[StudyConfig] = []
-    real_run_study = sim.calibrate.run_study
-
-    def recording(config: StudyConfig, *args: Any, **kwargs: Any) -> Any:
-        flown.append(config)
-        return real_run_study(config, *args, **kwargs)
-
-    monkeypatch.setattr(sim.calibrate, "run_study", recording)
+    flown = _fly_small_and_record(monkeypatch, StudyConfig(subjects=1, trials=2, max_trial_s=8.0))
     monkeypatch.setattr(sim.calibrate, "FORCE_GRID", {"compliance_gain": (0.25,), "distraction_gain": (3.0,)})
     ex = LocalExecutor(1)
     try:
