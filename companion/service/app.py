@@ -56,7 +56,7 @@ from typing import Any
 
 import numpy as np
 
-from companion.controller import TeleopController
+from companion.controller import CommandMode, TeleopController
 from companion.errors import DeviceError, EngageRefusedError, HapticCbfError, LinkError
 from companion.maps import Map, load_map
 from companion.placement import MapPlacement, check_fit
@@ -1002,7 +1002,7 @@ class Service:
         placement = await self._place_map(airborne)
         self.placement_box.set(placement)
         self._event("info", placement.describe())
-        self._check_fit("engaging")
+        self._check_fit("engaging", airborne)
         home = snap.home
         home_down = home[5] if home is not None and math.isfinite(home[5]) else 0.0
         self._target_down = home_down - self.map.altitude_m
@@ -1022,7 +1022,7 @@ class Service:
         await asyncio.sleep(_PRIME_S)
         if not self.link_status.connected:
             raise EngageRefusedError("link lost while priming setpoints")
-        self._check_fit("entering offboard")
+        self._check_fit("entering offboard", airborne)
         await self._wait_for_centred_stylus()
         if self.servo is not None:
             self.servo.require_centre("entering offboard")
@@ -1100,9 +1100,14 @@ class Service:
         )
         return margin
 
-    def _check_fit(self, when: str) -> None:
-        """Refuse when the vehicle disc (with the static and the estimator margins) does not
-        fit where the vehicle is: naming the obstacle and the distance."""
+    def _check_fit(self, when: str, airborne: bool) -> None:
+        """Refuse when the vehicle disc does not fit where the vehicle is, naming the obstacle
+        and the distance. On the ground the disc grown by the static and the estimator margins
+        must fit too. Airborne (a restart or a re-engagement in flight) a disc that fits only
+        without the margins is let through with a warning: the autopilot's hold has drifted it
+        there (PX4's Hold on SIH wanders 0.2-0.6 m), refusing would leave it there, and the
+        barriers, negative inside the margin, back it out (at most ``recovery_speed_mps`` in
+        filter mode; as a force on the hand in feedback mode)."""
         placed = self.vehicle_in_map()
         if placed is None:
             raise EngageRefusedError(f"{when}: no vehicle position in the map yet")
@@ -1120,7 +1125,13 @@ class Service:
                 f"with the estimator's margin ({est:.2f} m) and margin_m ({static:.2f} m) "
                 f"the vehicle disc overlaps {grown.obstacle} by {-grown.clearance:.2f} m"
             )
-            raise EngageRefusedError(f"{when}: {why} (at map N {mn:.2f} E {me:.2f} m): no room in this lane")
+            if not airborne:
+                raise EngageRefusedError(f"{when}: {why} (at map N {mn:.2f} E {me:.2f} m): no room in this lane")
+            if when == "engaging":  # said once per engagement
+                out = ("the force pushes the hand out" if self.config.control.mode is CommandMode.FEEDBACK
+                       else f"the filter backs it out at up to {self.config.params.cbf.recovery_speed_mps:g} m/s")
+                self._event("warning", f"{when} airborne inside the margin: {why} (at map N {mn:.2f} E {me:.2f} m); "
+                                       f"{out}")  # fmt: skip
 
     async def _place_map(self, airborne: bool) -> MapPlacement:
         pcfg = self.config.placement

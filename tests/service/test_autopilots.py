@@ -75,20 +75,28 @@ def _push(seconds: float):  # type: ignore[no-untyped-def]
 
 @pytest.mark.parametrize(
     ("seen_at", "words"),
-    [((1.0, 0.1), r"the vehicle disc overlaps wall boundary.east_min by 0\.1[2-8] m"),
+    [((1.0, 0.1), r"the vehicle disc overlaps wall boundary.east_min by 0\.\d\d m"),
+     ((1.0, 0.3), r"with the estimator's margin \(0\.\d\d m\) and margin_m \(0\.10 m\) the vehicle disc overlaps "
+                  r"wall boundary.east_min by 0\.\d\d m .*no room in this lane"),
      ((-2.0, 1.0), r"the vehicle at map N -2\.0\d E (0\.9|1\.0)\d m is outside the map")],
 )  # fmt: skip
 def test_a_vehicle_in_a_wall_or_outside_the_map_is_not_flown(hallway, seen_at, words: str) -> None:  # type: ignore[no-untyped-def]
     """A surveyed map (placement local) whose survey is off: the vehicle boots at the start,
-    but the survey puts it in the west wall, or 2 m south of the map. The service names the
-    obstacle and the distance (or says it is outside), and never arms."""
+    but the survey puts it in the west wall, within its margin, or 2 m south of the map. The
+    service names the obstacle and the distance (or says it is outside), and never arms."""
     # the autopilot's local (0, 0) is the boot position; the survey claims it is map ``seen_at``
     survey = {"mode": PlacementMode.LOCAL, "north_m": -seen_at[0], "east_m": -seen_at[1]}
     flight = refusal_run(hallway, airborne=False, config={"placement": survey})
     assert flight.report is not None
     text = " ".join(flight.report.refusals)
     print(text)
-    assert re.search(words, text), text  # (the estimate is a couple of cm off the truth)
+    assert re.search(words, text), text
+    seen = re.search(r"by (\d\.\d\d) m .*at map N (-?\d\.\d\d) E (-?\d\.\d\d) m", text)
+    if seen is not None:  # the distance is the estimate's (PX4's error is up to ~0.1 m here), and named right
+        by, north, east = (float(g) for g in seen.groups())
+        assert abs(north - seen_at[0]) < 0.15 and abs(east - seen_at[1]) < 0.15, text
+        if "estimator's margin" not in text:
+            assert abs(by - (hallway.vehicle_radius_m - east)) < 0.011, text
     assert not flight.column("armed").any()
 
 
@@ -268,6 +276,61 @@ def test_restart_in_flight_resumes_at_the_interlock_without_a_takeoff(hallway, a
     assert any("already airborne" in t for t in texts)
     assert not any(t.startswith("took off") for t in texts)
     assert flight.service.placement_box.get() == MapPlacement(-1.0, -1.0, 0.0, "start pose saved at engagement")
+
+
+def _saved_start_pose(path, m, origin: tuple[float, float]) -> None:  # type: ignore[no-untyped-def]
+    """What a first service saved at engagement on the ground: the map's origin (local N, E m)."""
+    import json
+
+    record = {"origin_north": origin[0], "origin_east": origin[1], "yaw": 0.0, "map": m.name, "saved": time.time(),
+              "home": None}  # fmt: skip
+    path.write_text(json.dumps(record))
+
+
+@pytest.mark.parametrize("autopilot", FLAVOURS)
+def test_a_restart_in_flight_inside_the_margin_resumes_and_backs_out(hallway, autopilot: str, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """PX4 SITL's restart in flight: while no service flew it, PX4's Hold wandered the
+    vehicle 0.2-0.6 m, into the wall margin (disc clear, disc + margins not). The restarted
+    service resumes with a warning instead of refusing (refusing would leave it holding
+    there), and in filter mode the barriers back it out, slowly, never touching. Here the
+    vehicle hovers 0.05 m clear of the east wall (boot at map N 1 E 0.3) under the start pose
+    saved at the first engagement."""
+    state = tmp_path / "placement.json"
+    _saved_start_pose(state, hallway, (-1.0, -0.3))
+    hand = TestHand()
+
+    async def scenario(flight: Flight) -> None:
+        await wait_until(lambda: flight.column("clearance")[-1] > 0.2, 20.0, "the vehicle to back out of the margin")
+        flight.mark("out")
+        await asyncio.sleep(1.0)
+
+    flight = run_flight(
+        hallway, scenario, operator_factory=lambda _: hand, autopilot=autopilot,
+        emulator={"boot_position": (1.0, 0.3)}, control=ControlConfig(mode=CommandMode.FILTER),
+        config={"placement": {"mode": PlacementMode.START_POSE, "state_file": str(state)}},
+    )  # fmt: skip
+    texts = events(flight)
+    assert flight.report is not None and flight.report.refusals == []
+    warning = next(t for t in texts if "airborne inside the margin" in t)
+    print(warning)
+    assert re.search(r"overlaps wall boundary.east_min by 0\.\d\d m \(at map N 1\.0\d E 0\.[23]\d m\); "
+                     r"the filter backs it out at up to 0\.5 m/s", warning), warning  # fmt: skip
+    assert any("already airborne" in t for t in texts)
+    clearance = flight.column("clearance")
+    speed = np.hypot(flight.column("v_north"), flight.column("v_east"))
+    assert clearance.min() > 0.0
+    assert speed.max() < 0.6  # the recovery speed (0.5 m/s) and the autopilot's tracking
+
+
+def test_a_restart_in_flight_with_the_disc_in_a_wall_is_refused(hallway, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Airborne, the margin may be entered, the wall may not: a saved placement that puts the
+    hovering vehicle's disc 0.10 m into the east wall is refused, naming it, and PX4 holds."""
+    state = tmp_path / "placement.json"
+    _saved_start_pose(state, hallway, (-1.0, -0.15))  # the vehicle hovers at the map's start (1, 1)
+    flight = refusal_run(hallway, config={"placement": {"mode": PlacementMode.START_POSE, "state_file": str(state)}})
+    text = " ".join(flight.report.refusals) if flight.report else ""
+    assert re.search(r"the vehicle disc overlaps wall boundary.east_min by 0\.(09|10|11) m", text), text
+    assert flight.mode() == "Hold"
 
 
 def test_restart_in_flight_without_a_saved_placement_is_refused(hallway, tmp_path) -> None:  # type: ignore[no-untyped-def]

@@ -348,10 +348,35 @@ def test_the_demo_operator_re_engages_after_the_event_loop_stalls(autopilot: str
     for t, level, text in result.report.events:
         print(f"  {t:8.2f} {level:7s} {text}")
     print(f"the loop was blocked at {stalled_at:.2f} (monotonic s)")
+    print(nearest_approach(result, stalled_at))  # the demo's default map
     assert result.report.hand_control_ends[:1] == ["event loop stalled"]
     assert result.reengagements[:1] == ["event loop stalled"]
     assert len(result.targets_reached) == result.targets_total == 5
     assert result.min_clearance_truth >= 0.0
+
+
+def nearest_approach(result, since: float) -> str:  # type: ignore[no-untyped-def]
+    """Where and when (s after ``since``, monotonic) the truth came nearest a surface, and
+    the service's estimate then: for reading a touch off a test's output."""
+    from companion.maps import load_map
+    from companion.placement import MapPlacement
+    from companion.service.config import ServiceConfig
+    from companion.service.demo import _clearances
+
+    rows, est = result.ground_truth, result.estimate
+    if rows is None or not len(rows) or est is None or not len(est):
+        return "nearest approach: no truth recorded"
+    m = load_map(ServiceConfig().map)
+    true_map = MapPlacement.at_start_pose(m, 0.0, 0.0, float(rows[0, 3]))
+    flying = rows[rows[:, 0] >= est[0, 0]]
+    pts = np.array([true_map.to_map(n, e) for n, e in flying[:, 1:3]]).reshape(-1, 2)
+    clear = _clearances(m, pts, m.vehicle_radius_m)
+    i = int(np.argmin(clear))
+    t = float(flying[i, 0])
+    j = int(np.argmin(np.abs(est[:, 0] - t)))
+    return (f"nearest approach: {clear[i]:.3f} m true at {t - since:+.2f} s after the stall, "
+            f"true map N {pts[i, 0]:.2f} E {pts[i, 1]:.2f} m; "
+            f"the service's estimate then N {est[j, 1]:.2f} E {est[j, 2]:.2f} m")  # fmt: skip
 
 
 # ------------------------------------------------------------------ the box barrier
