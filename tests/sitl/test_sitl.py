@@ -374,9 +374,23 @@ def nearest_approach(result, since: float) -> str:  # type: ignore[no-untyped-de
     i = int(np.argmin(clear))
     t = float(flying[i, 0])
     j = int(np.argmin(np.abs(est[:, 0] - t)))
+    speed = np.hypot(*np.gradient(pts, flying[:, 0], axis=0).T)[i] if len(pts) > 2 else math.nan
+
+    def error_at(lag: float) -> np.ndarray:  # |estimate(t) - truth(t - lag)| (m), over the flight
+        tt = est[:, 0] - lag
+        ok = (tt >= flying[0, 0]) & (tt <= flying[-1, 0])
+        true_xy = np.column_stack([np.interp(tt[ok], flying[:, 0], pts[:, k]) for k in (0, 1)])
+        return np.hypot(*(est[ok, 1:3] - true_xy).T)
+
+    lags = np.arange(0.0, 0.51, 0.01)
+    best = float(lags[int(np.argmin([np.sqrt(np.mean(error_at(lag) ** 2)) for lag in lags]))])
+    now, shifted = error_at(0.0), error_at(best)
     return (f"nearest approach: {clear[i]:.3f} m true at {t - since:+.2f} s after the stall, "
-            f"true map N {pts[i, 0]:.2f} E {pts[i, 1]:.2f} m; "
-            f"the service's estimate then N {est[j, 1]:.2f} E {est[j, 2]:.2f} m")  # fmt: skip
+            f"true map N {pts[i, 0]:.2f} E {pts[i, 1]:.2f} m at {speed:.2f} m/s; "
+            f"the service's estimate then N {est[j, 1]:.2f} E {est[j, 2]:.2f} m. Estimate - truth over the "
+            f"flight: p50 {np.median(now):.3f} m, p95 {np.percentile(now, 95):.3f} m; against the truth "
+            f"{best:.2f} s earlier (the best lag) p50 {np.median(shifted):.3f} m, "
+            f"p95 {np.percentile(shifted, 95):.3f} m")  # fmt: skip
 
 
 # ------------------------------------------------------------------ the box barrier
