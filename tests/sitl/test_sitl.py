@@ -376,21 +376,32 @@ def nearest_approach(result, since: float) -> str:  # type: ignore[no-untyped-de
     j = int(np.argmin(np.abs(est[:, 0] - t)))
     speed = np.hypot(*np.gradient(pts, flying[:, 0], axis=0).T)[i] if len(pts) > 2 else math.nan
 
-    def error_at(lag: float) -> np.ndarray:  # |estimate(t) - truth(t - lag)| (m), over the flight
+    def pairs(lag: float) -> tuple[np.ndarray, np.ndarray]:  # estimate(t) and truth(t - lag), map m
         tt = est[:, 0] - lag
         ok = (tt >= flying[0, 0]) & (tt <= flying[-1, 0])
-        true_xy = np.column_stack([np.interp(tt[ok], flying[:, 0], pts[:, k]) for k in (0, 1)])
-        return np.hypot(*(est[ok, 1:3] - true_xy).T)
+        return est[ok, 1:3], np.column_stack([np.interp(tt[ok], flying[:, 0], pts[:, k]) for k in (0, 1)])
 
+    def rigid_fit(lag: float) -> tuple[float, np.ndarray]:
+        """The rotation (rad) and shift that best map truth(t - lag) onto the estimate (the
+        placement's heading and position error at engagement, and the estimate's latency),
+        and what is left (m): the estimator's own error."""
+        seen, true_xy = pairs(lag)
+        a, b = true_xy - true_xy.mean(axis=0), seen - seen.mean(axis=0)
+        turn = math.atan2(float(np.sum(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0])), float(np.sum(a * b)))
+        c, s = math.cos(turn), math.sin(turn)
+        return turn, np.hypot(*(b - a @ np.array([[c, s], [-s, c]])).T)
+
+    seen, true_xy = pairs(0.0)
+    raw = np.hypot(*(seen - true_xy).T)
     lags = np.arange(0.0, 0.51, 0.01)
-    best = float(lags[int(np.argmin([np.sqrt(np.mean(error_at(lag) ** 2)) for lag in lags]))])
-    now, shifted = error_at(0.0), error_at(best)
+    lag = float(lags[int(np.argmin([np.mean(rigid_fit(x)[1] ** 2) for x in lags]))])
+    turn, left = rigid_fit(lag)
     return (f"nearest approach: {clear[i]:.3f} m true at {t - since:+.2f} s after the stall, "
             f"true map N {pts[i, 0]:.2f} E {pts[i, 1]:.2f} m at {speed:.2f} m/s; "
             f"the service's estimate then N {est[j, 1]:.2f} E {est[j, 2]:.2f} m. Estimate - truth over the "
-            f"flight: p50 {np.median(now):.3f} m, p95 {np.percentile(now, 95):.3f} m; against the truth "
-            f"{best:.2f} s earlier (the best lag) p50 {np.median(shifted):.3f} m, "
-            f"p95 {np.percentile(shifted, 95):.3f} m")  # fmt: skip
+            f"flight: p50 {np.median(raw):.3f} m, p95 {np.percentile(raw, 95):.3f} m; after the best rigid fit "
+            f"(a turn of {math.degrees(turn):+.2f} deg, a lag of {lag:.2f} s) p50 {np.median(left):.3f} m, "
+            f"p95 {np.percentile(left, 95):.3f} m")  # fmt: skip
 
 
 # ------------------------------------------------------------------ the box barrier
