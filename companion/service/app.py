@@ -1101,13 +1101,15 @@ class Service:
         return margin
 
     def _check_fit(self, when: str, airborne: bool) -> None:
-        """Refuse when the vehicle disc does not fit where the vehicle is, naming the obstacle
-        and the distance. On the ground the disc grown by the static and the estimator margins
-        must fit too. Airborne (a restart or a re-engagement in flight) a disc that fits only
-        without the margins is let through with a warning: the autopilot's hold has drifted it
-        there (PX4's Hold on SIH wanders 0.2-0.6 m), refusing would leave it there, and the
-        barriers, negative inside the margin, back it out (at most ``recovery_speed_mps`` in
-        filter mode; as a force on the hand in feedback mode)."""
+        """Refuse when the vehicle does not fit where it is, naming the obstacle and the
+        distance. On the ground the disc grown by the static and the estimator margins must
+        fit. Airborne (a restart or a re-engagement in flight) the autopilot's hold may have
+        drifted it (PX4's Hold on SIH wanders 0.2-0.6 m over 6 s) into the margin, or into an
+        obstacle by less than the estimator's margin, where the truth may still be clear:
+        refusing would leave it there, so it engages with a warning and the barriers back it
+        out (at most ``recovery_speed_mps`` in filter mode; as a force on the hand in feedback
+        mode). A deeper overlap, more than the estimate's error explains, or a vehicle
+        outside the map, says the map is misplaced, and is refused."""
         placed = self.vehicle_in_map()
         if placed is None:
             raise EngageRefusedError(f"{when}: no vehicle position in the map yet")
@@ -1116,22 +1118,29 @@ class Service:
         static = self.config.params.cbf.margin_m
         est = self._estimator_margin_now(time.monotonic())
         est = est if math.isfinite(est) else 0.0
+        where = f"(at map N {mn:.2f} E {me:.2f} m)"
         fit = check_fit(self.map, mn, me, radius)
-        if not fit.ok:
-            raise EngageRefusedError(f"{when}: {fit.message()} (map {self.map.name})")
+        if not fit.ok and not (airborne and fit.inside and -fit.clearance <= est):
+            beyond = (f", more than the estimator's margin ({est:.2f} m) explains: is the map placed right?"
+                      if airborne and fit.inside else "")  # fmt: skip
+            raise EngageRefusedError(f"{when}: {fit.message()}{beyond} (map {self.map.name})")
         grown = check_fit(self.map, mn, me, radius, static + est)
-        if not grown.ok:
-            why = (
-                f"with the estimator's margin ({est:.2f} m) and margin_m ({static:.2f} m) "
-                f"the vehicle disc overlaps {grown.obstacle} by {-grown.clearance:.2f} m"
-            )
-            if not airborne:
-                raise EngageRefusedError(f"{when}: {why} (at map N {mn:.2f} E {me:.2f} m): no room in this lane")
-            if when == "engaging":  # said once per engagement
-                out = ("the force pushes the hand out" if self.config.control.mode is CommandMode.FEEDBACK
-                       else f"the filter backs it out at up to {self.config.params.cbf.recovery_speed_mps:g} m/s")
-                self._event("warning", f"{when} airborne inside the margin: {why} (at map N {mn:.2f} E {me:.2f} m); "
-                                       f"{out}")  # fmt: skip
+        if grown.ok:
+            return
+        if not fit.ok:
+            why = (f"the vehicle disc overlaps {fit.obstacle} by {-fit.clearance:.2f} m {where}, within the "
+                   f"estimator's margin ({est:.2f} m): the truth may be clear")  # fmt: skip
+        else:
+            why = (f"with the estimator's margin ({est:.2f} m) and margin_m ({static:.2f} m) the vehicle disc "
+                   f"overlaps {grown.obstacle} by {-grown.clearance:.2f} m {where}")  # fmt: skip
+        if not airborne:
+            raise EngageRefusedError(f"{when}: {why}: no room in this lane")
+        if when == "engaging":  # said once per engagement
+            recovery = self.config.params.cbf.recovery_speed_mps
+            out = ("the force pushes the hand out" if self.config.control.mode is CommandMode.FEEDBACK
+                   else f"the filter backs it out at up to {recovery:g} m/s")  # fmt: skip
+            inside = "an obstacle" if not fit.ok else "the margin"
+            self._event("warning", f"{when} airborne inside {inside}: {why}; {out}")
 
     async def _place_map(self, airborne: bool) -> MapPlacement:
         pcfg = self.config.placement

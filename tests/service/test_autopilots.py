@@ -288,19 +288,30 @@ def _saved_start_pose(path, m, origin: tuple[float, float]) -> None:  # type: ig
 
 
 @pytest.mark.parametrize("autopilot", FLAVOURS)
-def test_a_restart_in_flight_inside_the_margin_resumes_and_backs_out(hallway, autopilot: str, tmp_path) -> None:  # type: ignore[no-untyped-def]
+@pytest.mark.parametrize(
+    ("saved_east", "words"),
+    [(-0.3, r"inside the margin: with the estimator's margin \(0\.\d\d m\) and margin_m \(0\.10 m\) the vehicle "
+            r"disc overlaps wall boundary.east_min by 0\.\d\d m \(at map N 1\.0\d E 0\.[23]\d m\)"),
+     (-0.2, r"inside an obstacle: the vehicle disc overlaps wall boundary.east_min by 0\.0\d m \(at map N 1\.0\d "
+            r"E 0\.[12]\d m\), within the estimator's margin \(0\.[12]\d m\): the truth may be clear")],
+    ids=["in-the-margin", "in-the-wall-within-the-estimate-error"],
+)  # fmt: skip
+def test_a_restart_in_flight_inside_the_margin_resumes_and_backs_out(  # type: ignore[no-untyped-def]
+    hallway, autopilot: str, saved_east: float, words: str, tmp_path
+) -> None:
     """PX4 SITL's restart in flight: while no service flew it, PX4's Hold wandered the
-    vehicle 0.2-0.6 m, into the wall margin (disc clear, disc + margins not). The restarted
-    service resumes with a warning instead of refusing (refusing would leave it holding
-    there), and in filter mode the barriers back it out, slowly, never touching. Here the
-    vehicle hovers 0.05 m clear of the east wall (boot at map N 1 E 0.3) under the start pose
-    saved at the first engagement."""
+    vehicle 0.2-0.6 m, into the wall margin (disc clear, disc + margins not), and once 0.01
+    m into a divider (in its estimate). The restarted service resumes with a warning instead
+    of refusing (refusing would leave it holding there), and in filter mode the barriers
+    back it out, slowly, never touching. The vehicle hovers at map N 1 E 0.3, 0.05 m clear of
+    the east wall; the start pose saved at the first engagement puts it there, or 0.1 m
+    further east in the service's map: 0.05 m into the wall, within the estimate's error."""
     state = tmp_path / "placement.json"
-    _saved_start_pose(state, hallway, (-1.0, -0.3))
+    _saved_start_pose(state, hallway, (-1.0, saved_east))
     hand = TestHand()
 
     async def scenario(flight: Flight) -> None:
-        await wait_until(lambda: flight.column("clearance")[-1] > 0.2, 20.0, "the vehicle to back out of the margin")
+        await wait_until(lambda: flight.column("clearance")[-1] > 0.3, 20.0, "the vehicle to back out of the margin")
         flight.mark("out")
         await asyncio.sleep(1.0)
 
@@ -311,10 +322,9 @@ def test_a_restart_in_flight_inside_the_margin_resumes_and_backs_out(hallway, au
     )  # fmt: skip
     texts = events(flight)
     assert flight.report is not None and flight.report.refusals == []
-    warning = next(t for t in texts if "airborne inside the margin" in t)
+    warning = next(t for t in texts if "engaging airborne inside" in t)
     print(warning)
-    assert re.search(r"overlaps wall boundary.east_min by 0\.\d\d m \(at map N 1\.0\d E 0\.[23]\d m\); "
-                     r"the filter backs it out at up to 0\.5 m/s", warning), warning  # fmt: skip
+    assert re.search(words + r"; the filter backs it out at up to 0\.5 m/s", warning), warning
     assert any("already airborne" in t for t in texts)
     clearance = flight.column("clearance")
     speed = np.hypot(flight.column("v_north"), flight.column("v_east"))
@@ -322,14 +332,18 @@ def test_a_restart_in_flight_inside_the_margin_resumes_and_backs_out(hallway, au
     assert speed.max() < 0.6  # the recovery speed (0.5 m/s) and the autopilot's tracking
 
 
-def test_a_restart_in_flight_with_the_disc_in_a_wall_is_refused(hallway, tmp_path) -> None:  # type: ignore[no-untyped-def]
-    """Airborne, the margin may be entered, the wall may not: a saved placement that puts the
-    hovering vehicle's disc 0.10 m into the east wall is refused, naming it, and PX4 holds."""
+def test_a_restart_in_flight_with_the_disc_deep_in_a_wall_is_refused(hallway, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Airborne, the disc may overlap a wall by what the estimate's error explains, not
+    more: a saved placement that puts the hovering vehicle's disc 0.20 m into the east wall
+    (PX4's estimator margin here is about 0.12 m) says the map is misplaced. It is refused,
+    naming the wall, the depth and the margin, and PX4 holds."""
     state = tmp_path / "placement.json"
-    _saved_start_pose(state, hallway, (-1.0, -0.15))  # the vehicle hovers at the map's start (1, 1)
+    _saved_start_pose(state, hallway, (-1.0, -0.05))  # the vehicle hovers at the map's start (1, 1)
     flight = refusal_run(hallway, config={"placement": {"mode": PlacementMode.START_POSE, "state_file": str(state)}})
     text = " ".join(flight.report.refusals) if flight.report else ""
-    assert re.search(r"the vehicle disc overlaps wall boundary.east_min by 0\.(09|10|11) m", text), text
+    assert re.search(r"the vehicle disc overlaps wall boundary.east_min by 0\.(19|20|21) m \(at map N 1\.\d\d "
+                     r"E 0\.0\d m\), more than the estimator's margin \(0\.1\d m\) explains: is the map placed "
+                     r"right\?", text), text  # fmt: skip
     assert flight.mode() == "Hold"
 
 
