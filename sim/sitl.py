@@ -53,7 +53,11 @@ EARTH_RADIUS_M = 6_371_000.0
 
 #: PX4 parameters for EKF2 to fuse the bridge's vision odometry instead of GPS.
 VISION_PARAMS = {
-    "EKF2_EV_CTRL": 11,  # horizontal position, vertical position, yaw (a motion-capture system: no velocity)
+    # horizontal position, vertical position, velocity, yaw: the bridge's velocity is fused. With
+    # position and yaw only (11) EKF2 on SIH was off the truth by p95 0.17 m (velocity sd 0.16
+    # m/s) while it reported eph 0.024 m: 3-4x overconfident, beyond the CBF's estimator margin
+    # (PX4 SITL hallway runs touched by up to 0.06 m). Fused, p95 0.07 m (eph 0.013 m reported).
+    "EKF2_EV_CTRL": 15,
     "EKF2_GPS_CTRL": 0,  # no GNSS: indoors
     "EKF2_HGT_REF": 3,  # height from vision
     "EKF2_MAG_TYPE": 5,  # no magnetometer: heading from vision

@@ -89,6 +89,7 @@ def test_hallway_five_targets(autopilot: str, mode: str, run_dir) -> None:  # ty
     finally:
         sitl.stop()
     print(result.summary())
+    print(nearest_approach(result, what="the first estimate"))
     assert len(result.targets_reached) == result.targets_total == 5
     assert result.min_clearance_estimate >= 0.0
     assert result.min_clearance_truth >= 0.0
@@ -355,9 +356,10 @@ def test_the_demo_operator_re_engages_after_the_event_loop_stalls(autopilot: str
     assert result.min_clearance_truth >= 0.0
 
 
-def nearest_approach(result, since: float) -> str:  # type: ignore[no-untyped-def]
-    """Where and when (s after ``since``, monotonic) the truth came nearest a surface, and
-    the service's estimate then: for reading a touch off a test's output."""
+def nearest_approach(result, since: float | None = None, what: str = "the stall") -> str:  # type: ignore[no-untyped-def]
+    """Where and when (s after ``since``, monotonic; by default the first estimate) the truth
+    came nearest a surface, and the service's estimate then, and how far the estimate was
+    off the truth over the flight: for reading a touch off a test's output."""
     from companion.maps import load_map
     from companion.placement import MapPlacement
     from companion.service.config import ServiceConfig
@@ -373,6 +375,7 @@ def nearest_approach(result, since: float) -> str:  # type: ignore[no-untyped-de
     clear = _clearances(m, pts, m.vehicle_radius_m)
     i = int(np.argmin(clear))
     t = float(flying[i, 0])
+    since = float(est[0, 0]) if since is None else since
     j = int(np.argmin(np.abs(est[:, 0] - t)))
     speed = np.hypot(*np.gradient(pts, flying[:, 0], axis=0).T)[i] if len(pts) > 2 else math.nan
 
@@ -396,9 +399,10 @@ def nearest_approach(result, since: float) -> str:  # type: ignore[no-untyped-de
     lags = np.arange(0.0, 0.51, 0.01)
     lag = float(lags[int(np.argmin([np.mean(rigid_fit(x)[1] ** 2) for x in lags]))])
     turn, left = rigid_fit(lag)
-    return (f"nearest approach: {clear[i]:.3f} m true at {t - since:+.2f} s after the stall, "
+    return (f"nearest approach: {clear[i]:.3f} m true at {t - since:+.2f} s after {what}, "
             f"true map N {pts[i, 0]:.2f} E {pts[i, 1]:.2f} m at {speed:.2f} m/s; "
-            f"the service's estimate then N {est[j, 1]:.2f} E {est[j, 2]:.2f} m. Estimate - truth over the "
+            f"the service's estimate then ({est[j, 0] - t:+.2f} s) N {est[j, 1]:.2f} E {est[j, 2]:.2f} m "
+            f"(the estimates span {est[0, 0] - since:+.1f}..{est[-1, 0] - since:+.1f} s). Estimate - truth over the "
             f"flight: p50 {np.median(raw):.3f} m, p95 {np.percentile(raw, 95):.3f} m; after the best rigid fit "
             f"(a turn of {math.degrees(turn):+.2f} deg, a lag of {lag:.2f} s) p50 {np.median(left):.3f} m, "
             f"p95 {np.percentile(left, 95):.3f} m")  # fmt: skip
