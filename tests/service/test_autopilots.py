@@ -252,17 +252,21 @@ def test_unsafe_failsafe_params_are_refused_when_the_service_may_not_set_them(ha
 
 
 # ---------------------------------------------------------- 6. restart in flight
+def _saved_start_pose(path, m, origin: tuple[float, float]) -> None:  # type: ignore[no-untyped-def]
+    """What a first service saved at engagement on the ground: the map's origin (local N, E m)."""
+    import json
+
+    record = {"origin_north": origin[0], "origin_east": origin[1], "yaw": 0.0, "map": m.name, "saved": time.time(),
+              "home": None}  # fmt: skip
+    path.write_text(json.dumps(record))
+
+
 @pytest.mark.parametrize("autopilot", FLAVOURS)
 def test_restart_in_flight_resumes_at_the_interlock_without_a_takeoff(hallway, autopilot: str, tmp_path) -> None:  # type: ignore[no-untyped-def]
     from companion.placement import MapPlacement
 
     state = tmp_path / "placement.json"
-    # what the first service saved at engagement on the ground (start pose at local (0, 0))
-    import json
-
-    record = {"origin_north": -1.0, "origin_east": -1.0, "yaw": 0.0, "map": hallway.name, "saved": time.time(),
-              "home": None}  # fmt: skip
-    state.write_text(json.dumps(record))
+    _saved_start_pose(state, hallway, (-1.0, -1.0))  # the start pose at local (0, 0)
     hand = TestHand()
 
     async def scenario(flight: Flight) -> None:
@@ -276,15 +280,6 @@ def test_restart_in_flight_resumes_at_the_interlock_without_a_takeoff(hallway, a
     assert any("already airborne" in t for t in texts)
     assert not any(t.startswith("took off") for t in texts)
     assert flight.service.placement_box.get() == MapPlacement(-1.0, -1.0, 0.0, "start pose saved at engagement")
-
-
-def _saved_start_pose(path, m, origin: tuple[float, float]) -> None:  # type: ignore[no-untyped-def]
-    """What a first service saved at engagement on the ground: the map's origin (local N, E m)."""
-    import json
-
-    record = {"origin_north": origin[0], "origin_east": origin[1], "yaw": 0.0, "map": m.name, "saved": time.time(),
-              "home": None}  # fmt: skip
-    path.write_text(json.dumps(record))
 
 
 @pytest.mark.parametrize("autopilot", FLAVOURS)
