@@ -274,6 +274,7 @@ from drivers.sim import HandAction, PaperSprings, StylusState
 from sim.collision import CollisionMap
 
 __all__ = [
+    "ROUTE_CLEARANCE_COST_M",
     "ForceResponse",
     "Observation",
     "Pilot",
@@ -341,6 +342,23 @@ class ForceResponse:
 
 
 _FR = ForceResponse()
+
+#: How strongly the pilot's mental route (:meth:`Route.plan`) prefers clearance over
+#: length (m): a grid step costs its length times ``1 + ROUTE_CLEARANCE_COST_M / c``, c
+#: the vehicle disc's clearance there. At 0.6 m the paper hallway's route runs along the
+#: lanes' middles (0.75 m clear) and passes the inside of each of its four corners 0.59 m
+#: clear. Not from a source and not calibrated (the value of the study's first version).
+#: People cut corners more than that: drivers' commonest track through a curve cuts its
+#: inside (Spacek 2005, J Transp Eng 131:669), and walkers keep a "shy distance" of about
+#: 0.3-0.45 m from walls (Fruin 1971, "Pedestrian planning and design"), which 0.2 m
+#: would give (0.38 m at the corners). Tried at 0.2 m (a diagnosis; the README's study
+#: section): PRF's distance over N's rose to +0.2 to +1.3 m over the first 20 points of
+#: the stage-2 grid (significant at one), but PRF's extra time came with it (T_trial PRF >
+#: N significant at 14 of them, where the paper has n.s.); the base pilot's fit moved to
+#: its grid's corner (1.30 m/s / 0.075 m, N 23 failures, on a grid whose neighbours
+#: differ by up to 11), and stage 2's best loss was 1.2 (the published point's 1.0). Not
+#: adopted.
+ROUTE_CLEARANCE_COST_M = 0.6
 
 
 @dataclass(frozen=True)
@@ -505,8 +523,18 @@ class Route:
     curvature: np.ndarray
 
     @classmethod
-    def plan(cls, m: Map, resolution_m: float = 0.1, smooth_m: float = 0.35) -> Route:
-        """Shortest clearance-weighted grid path through the targets, smoothed and resampled."""
+    def plan(
+        cls, m: Map, resolution_m: float = 0.1, smooth_m: float = 0.35, clearance_cost_m: float = ROUTE_CLEARANCE_COST_M
+    ) -> Route:
+        """Shortest clearance-weighted grid path through the targets, smoothed and resampled.
+
+        A step of the grid path costs its length times ``1 + clearance_cost_m / c``, c the
+        vehicle disc's clearance (m) there: the larger ``clearance_cost_m`` (m), the wider
+        the route keeps from walls and the less it cuts the inside of a corner (see
+        :data:`ROUTE_CLEARANCE_COST_M`).
+        """
+        if not (math.isfinite(clearance_cost_m) and clearance_cost_m >= 0.0):
+            raise ValueError(f"Route.plan: clearance_cost_m must be a finite number >= 0, got {clearance_cost_m!r}")
         r = m.vehicle_radius_m
         pts = [m.start.position, *[np.array(t.position) for t in m.targets]]
         if m.boundary is not None:
@@ -529,7 +557,7 @@ class Route:
         free = clear > 0.05
         idx = -np.ones((nx, ny), dtype=np.int64)
         idx[free] = np.arange(int(free.sum()))
-        weight = 1.0 + 0.6 / np.maximum(clear, 0.05)
+        weight = 1.0 + clearance_cost_m / np.maximum(clear, 0.05)
         rows: list[np.ndarray] = []
         cols: list[np.ndarray] = []
         vals: list[np.ndarray] = []

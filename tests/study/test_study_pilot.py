@@ -10,7 +10,7 @@ import pytest
 from companion.maps import load_map
 from drivers.sim import Operator, SimDevice, StylusState
 from sim.collision import CollisionMap
-from sim.pilot import Observation, Pilot, PilotParams, Population, Route, Scene, draw_subjects
+from sim.pilot import ROUTE_CLEARANCE_COST_M, Observation, Pilot, PilotParams, Population, Route, Scene, draw_subjects
 
 
 @pytest.fixture(scope="module")
@@ -42,6 +42,34 @@ def test_route_visits_every_target_and_stays_clear(hallway_route: tuple[Route, S
     assert min(clear) > 0.0
     # the hallway spiral: four 8 m legs, then the dead-end lane (about 32 m in all)
     assert 28.0 < route.length < 40.0
+
+
+def _corner_and_lane_clearance(route: Route) -> tuple[float, float]:
+    """The route's least clearance (m) and its median along the first leg's straight."""
+    m = load_map("paper_hallway")
+    col = CollisionMap.from_map(m, cutoff=3.0)
+    clear = np.array([col.query(float(p[0]), float(p[1]))[0] - m.vehicle_radius_m for p in route.points])
+    straight = (route.points[:, 0] > 2.0) & (route.points[:, 0] < 7.0) & (route.points[:, 1] < 2.0)
+    return float(clear.min()), float(np.median(clear[straight]))
+
+
+def test_the_route_cuts_corners_by_its_clearance_cost(hallway_route: tuple[Route, Scene]) -> None:
+    m = load_map("paper_hallway")
+    assert ROUTE_CLEARANCE_COST_M == 0.6
+    corner, lane = _corner_and_lane_clearance(hallway_route[0])
+    # the documented figures: 0.59 m past the inside corners; the 2 m lane's middle on the
+    # straight (1 m to either wall less the 0.25 m disc: 0.75 m)
+    assert corner == pytest.approx(0.59, abs=0.02)
+    assert lane == pytest.approx(0.75, abs=0.01)
+    shy, wider, narrower = (Route.plan(m, clearance_cost_m=c) for c in (0.2, 0.3, 0.1))
+    assert _corner_and_lane_clearance(shy) == pytest.approx((0.38, 0.75), abs=0.02)
+    assert _corner_and_lane_clearance(wider)[0] == pytest.approx(0.45, abs=0.02)
+    assert _corner_and_lane_clearance(narrower)[0] == pytest.approx(0.31, abs=0.02)
+    # cutting corners shortens the route
+    assert narrower.length < shy.length < wider.length < hallway_route[0].length
+    for bad in (-0.1, math.nan, math.inf):
+        with pytest.raises(ValueError, match="clearance_cost_m"):
+            Route.plan(m, clearance_cost_m=bad)
 
 
 def test_speed_profile_respects_preference_targets_and_braking(hallway_route: tuple[Route, Scene]) -> None:
