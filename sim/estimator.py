@@ -117,20 +117,28 @@ def _sigma_pos(drive_sigma: float, tv: float, tf: float, tp: float) -> float:
 PROFILES: dict[str, EstimatorProfile] = {
     # no error at all, and nothing reported (the emulator as it was)
     "ideal": EstimatorProfile("ideal"),
-    # indoor external vision (motion capture / VIO) fused by EKF2: ~2 cm, ~2 cm/s; reports
-    # 0.03 m / 0.03 m/s. An assumption for the demo, not a measurement.
+    # PX4 v1.17 SIH with external vision (``haptic-cbf sitl-vision``: the simulator's truth
+    # plus 2 cm / 2 cm/s white noise, EKF2_EV_CTRL 15, position and velocity fused), measured:
+    # ulog vehicle_local_position against vehicle_local_position_groundtruth over a 57 s
+    # hallway flight (tests/sitl, HAPTIC_CBF_SITL_KEEP, 2026-12-24). Position error sd
+    # 0.017 / 0.035 m (north / east; rms 0.028 per axis), 1/e times 1.7 / 0.9 s; velocity
+    # 0.040 / 0.092 m/s (rms 0.071), 1/e 1.7 / 0.7 s; its increments 0.016 / 0.040 / 0.087
+    # m/s over 0.04 / 0.2 / 1 s; vertical 0.020 m and 0.063 m/s; horizontal error p50 0.031,
+    # p95 0.069, max 0.095 m. EKF2 *reports* much less: eph 0.0126 m, evh 0.0234 m/s, epv
+    # 0.0092 m (medians), 3x and 4x below the truth, so this profile reports that too and a
+    # margin built from the reported covariance under-covers the error as on the real one.
     "vision": EstimatorProfile(
         "vision",
-        sigma_vel_mps=0.02,
-        tau_vel_s=1.0,
-        tau_filter_s=0.3,
-        tau_pos_s=1.4,
-        vertical_scale=0.5,
+        sigma_vel_mps=0.071,
+        tau_vel_s=0.8,
+        tau_filter_s=0.05,
+        tau_pos_s=0.48,
+        vertical_scale=0.8,
         noise_pos_m=0.003,
-        noise_vel_mps=0.005,
-        reported_pos_m=0.03,
-        reported_vel_mps=0.03,
-        reported_vert_m=0.03,
+        noise_vel_mps=0.004,
+        reported_pos_m=0.0126,
+        reported_vel_mps=0.0234,
+        reported_vert_m=0.0092,
         gps_h_acc_m=0.03,
         gps_v_acc_m=0.05,
     ),

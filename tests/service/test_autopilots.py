@@ -11,6 +11,7 @@ import asyncio
 import math
 import re
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -18,6 +19,7 @@ from conftest import Flight, TestHand, run_flight, wait_until
 
 from companion.controller import CommandMode, TeleopController
 from companion.service.config import ControlConfig, PlacementMode
+from sim.estimator import PROFILES
 from sim.waypoint_pilot import WallPusher
 
 HOLDING = {"px4": {"Hold"}, "ardupilot": {"BRAKE"}}
@@ -288,7 +290,7 @@ def test_restart_in_flight_resumes_at_the_interlock_without_a_takeoff(hallway, a
     [(-0.3, r"inside the margin: with the estimator's margin \(0\.\d\d m\) and margin_m \(0\.10 m\) the vehicle "
             r"disc overlaps wall boundary.east_min by 0\.\d\d m \(at map N 1\.0\d E 0\.[23]\d m\)"),
      (-0.2, r"inside an obstacle: the vehicle disc overlaps wall boundary.east_min by 0\.0\d m \(at map N 1\.0\d "
-            r"E 0\.[12]\d m\), within the estimator's margin \(0\.[12]\d m\): the truth may be clear")],
+            r"E 0\.[12]\d m\), within the estimator's margin \(0\.\d\d m\): the truth may be clear")],
     ids=["in-the-margin", "in-the-wall-within-the-estimate-error"],
 )  # fmt: skip
 def test_a_restart_in_flight_inside_the_margin_resumes_and_backs_out(  # type: ignore[no-untyped-def]
@@ -300,10 +302,20 @@ def test_a_restart_in_flight_inside_the_margin_resumes_and_backs_out(  # type: i
     of refusing (refusing would leave it holding there), and in filter mode the barriers
     back it out, slowly, never touching. The vehicle hovers at map N 1 E 0.3, 0.05 m clear of
     the east wall; the start pose saved at the first engagement puts it there, or 0.1 m
-    further east in the service's map: 0.05 m into the wall, within the estimate's error."""
+    further east in the service's map: 0.05 m into the wall, within the estimate's error.
+
+    On PX4 the estimate here reports PX4's accuracy but has no error: with the error PX4
+    SIH's EKF2 really has on vision (sd 0.03 m per axis, sim/estimator.py), a vehicle
+    hovering 5 cm from a wall touches it by chance, and which of the two cases the
+    engagement sees would be chance too. The rule is under test here; the hallway flights
+    fly the real error."""
     state = tmp_path / "placement.json"
     _saved_start_pose(state, hallway, (-1.0, saved_east))
     hand = TestHand()
+    emulator: dict[str, object] = {"boot_position": (1.0, 0.3)}
+    if autopilot == "px4":
+        emulator["estimator"] = replace(PROFILES["vision"], name="vision-without-error", sigma_vel_mps=0.0,
+                                        noise_pos_m=0.0, noise_vel_mps=0.0)  # fmt: skip
 
     async def scenario(flight: Flight) -> None:
         await wait_until(lambda: flight.column("clearance")[-1] > 0.3, 20.0, "the vehicle to back out of the margin")
@@ -312,7 +324,7 @@ def test_a_restart_in_flight_inside_the_margin_resumes_and_backs_out(  # type: i
 
     flight = run_flight(
         hallway, scenario, operator_factory=lambda _: hand, autopilot=autopilot,
-        emulator={"boot_position": (1.0, 0.3)}, control=ControlConfig(mode=CommandMode.FILTER),
+        emulator=emulator, control=ControlConfig(mode=CommandMode.FILTER),
         config={"placement": {"mode": PlacementMode.START_POSE, "state_file": str(state)}},
     )  # fmt: skip
     texts = events(flight)
@@ -330,15 +342,19 @@ def test_a_restart_in_flight_inside_the_margin_resumes_and_backs_out(  # type: i
 def test_a_restart_in_flight_with_the_disc_deep_in_a_wall_is_refused(hallway, tmp_path) -> None:  # type: ignore[no-untyped-def]
     """Airborne, the disc may overlap a wall by what the estimate's error explains, not
     more: a saved placement that puts the hovering vehicle's disc 0.20 m into the east wall
-    (PX4's estimator margin here is about 0.12 m) says the map is misplaced. It is refused,
-    naming the wall, the depth and the margin, and PX4 holds."""
+    (PX4's estimator margin here is about 0.07 m) says the map is misplaced. It is refused,
+    naming the wall, the depth (0.25 m less the named east: the estimate is off the truth by
+    a few cm, sim/estimator.py) and the margin, and PX4 holds."""
     state = tmp_path / "placement.json"
     _saved_start_pose(state, hallway, (-1.0, -0.05))  # the vehicle hovers at the map's start (1, 1)
     flight = refusal_run(hallway, config={"placement": {"mode": PlacementMode.START_POSE, "state_file": str(state)}})
     text = " ".join(flight.report.refusals) if flight.report else ""
-    assert re.search(r"the vehicle disc overlaps wall boundary.east_min by 0\.(19|20|21) m \(at map N 1\.\d\d "
-                     r"E 0\.0\d m\), more than the estimator's margin \(0\.1\d m\) explains: is the map placed "
-                     r"right\?", text), text  # fmt: skip
+    named = re.search(r"the vehicle disc overlaps wall boundary.east_min by (0\.\d\d) m \(at map N 1\.\d\d "
+                      r"E (-?0\.\d\d) m\), more than the estimator's margin \((0\.\d\d) m\) explains: is the map "
+                      r"placed right\?", text)  # fmt: skip
+    assert named, text
+    depth, east, margin = (float(g) for g in named.groups())
+    assert depth == pytest.approx(0.25 - east, abs=0.011) and 0.12 <= depth <= 0.30 and depth > margin, text
     assert flight.mode() == "Hold"
 
 

@@ -136,8 +136,11 @@ def test_stalled_servo_loop_brakes_the_vehicle_within_250_ms(hallway, tmp_path, 
     # 0.25 s after the loop hung, every setpoint the emulator received brakes (v_sp = -v):
     # none goes on north at the operator's 1 m/s, none faster than the recovery speed. Once
     # the vehicle overshoots south (the velocity loop's lag), -v points north, but only as
-    # fast as the vehicle goes south: CI saw 0.052 m/s against a -0.05 m/s overshoot
-    assert np.all(sp_north <= np.maximum(0.05, -v_north.min() + 0.05)), sp_north[:50]
+    # fast as the vehicle goes south: CI saw 0.052 m/s against a -0.05 m/s overshoot. v is
+    # the estimate's, which is off the truth's (v_north here) by PX4's velocity error on
+    # vision (sd 0.07 m/s, sim/estimator.py): 0.15 m/s allows two of those
+    assert np.all(sp_north <= np.maximum(0.05, -v_north.min()) + 0.15), sp_north[:50]
+    assert sp_north.max() < 0.5  # far below the operator's 1 m/s
     assert sp_north.max() < 0.2, sp_north  # the operator asked 1 m/s north
     assert np.all(setpoint_speed(flight, marks["hang"] + 0.25)[: int(0.65 / SETPOINT_DT)] <= 0.5 + 1e-6)
     speed = np.hypot(flight.column("v_north"), flight.column("v_east"))

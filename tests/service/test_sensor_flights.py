@@ -126,6 +126,7 @@ def test_a_scan_fault_in_flight_is_named_and_stops_the_vehicle(hallway, how: str
         found["at"] = asyncio.get_running_loop().time()
         await asyncio.sleep(4.0)
         found["speed"] = float(math.hypot(*flight.velocity()[:2]))
+        found["estimated_speed"] = float(math.hypot(*flight.emulator.estimate_local()[3:5]))
 
     flight = run_flight(
         hallway,
@@ -146,7 +147,11 @@ def test_a_scan_fault_in_flight_is_named_and_stops_the_vehicle(hallway, how: str
         assert report.sensors["malformed"].get(named, 0) > 5  # counted, never used
     if how == "blind":
         assert report.sensors["blind"] > 5
-    assert found["speed"] < 0.1  # held: the vehicle stopped
+    # held, not flying at 1 m/s: the velocity loop holds its estimate at zero, so the truth
+    # moves at the estimate's velocity error (PX4 on vision: sd 0.07 m/s per axis,
+    # sim/estimator.py; 0.10 m/s seen), and the estimate itself by what the loop has not
+    # yet taken out (0.12 m/s seen)
+    assert found["estimated_speed"] < 0.3 and found["speed"] < 0.3, found
     assert flight.column("in_contact").max() == 0.0
     clearance = flight.column("clearance")
     assert clearance.min() > 0.0

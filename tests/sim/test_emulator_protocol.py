@@ -129,8 +129,10 @@ def test_arm_takeoff_land_over_mavlink(lockstep: tuple[Emulator, MavClient], hal
     hb = c.of_type("HEARTBEAT")[-1]
     assert hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED and hb.custom_mode == 0x03040000
     gp = c.of_type("GLOBAL_POSITION_INT")[-1]
-    # the estimate after the climb: the realistic loop's dead time overshoots a little
-    assert gp.relative_alt == pytest.approx(hallway.altitude_m * 1000, abs=120)
+    # the estimate after the climb: the realistic loop's dead time overshoots a little (70 mm
+    # with no estimator error), and PX4's vertical velocity error on vision (sd 0.06 m/s,
+    # sim/estimator.py) moves the climb's end by as much again: 1451-1631 mm over seeds 0-3
+    assert gp.relative_alt == pytest.approx(hallway.altitude_m * 1000, abs=200)
     c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0)
     step_until(emu, [c], lambda: len(acks(c, M.MAV_CMD_COMPONENT_ARM_DISARM)) == 2, max_seconds=0.1)
     assert acks(c, M.MAV_CMD_COMPONENT_ARM_DISARM)[-1] == M.MAV_RESULT_TEMPORARILY_REJECTED

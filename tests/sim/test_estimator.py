@@ -77,11 +77,42 @@ def test_gps_sih_statistics_match_the_measured_ekf() -> None:
     assert prof.reported_pos_m == 0.29 and prof.reported_vel_mps == 0.135
 
 
-def test_vision_and_ardupilot_are_centimetre_grade() -> None:
-    for name, limit in (("vision", 0.03), ("ardupilot-sitl", 0.04)):
-        pos, vel = run(EstimatorModel(name, seed=0), 300.0)
-        assert np.abs(pos[:, :2]).std() < limit and np.abs(vel[:, :2]).std() < limit, name
-        assert PROFILES[name].reported_pos_m == 0.03
+def test_vision_statistics_match_the_measured_ekf_and_report_less() -> None:
+    """PX4 SIH's EKF2 on the external-vision bridge (EV_CTRL 15, ulog of a 57 s hallway flight):
+    position sd 0.017 / 0.035 m per axis (rms 0.028), velocity 0.040 / 0.092 m/s (rms 0.071),
+    1/e times 0.7-1.7 s; velocity-error increments 0.016 / 0.040 / 0.087 m/s over 0.04 / 0.2
+    / 1 s. It reported eph 0.0126 m and evh 0.0234 m/s: 3x and 4x below its real error."""
+    prof = PROFILES["vision"]
+    sv, sp, tv, tp = [], [], [], []
+    increments: dict[float, list[float]] = {0.04: [], 0.2: [], 1.0: []}
+    for seed in range(4):
+        pos, vel = run(EstimatorModel(prof, seed=seed), 120.0)
+        for axis in (0, 1):
+            sv.append(vel[:, axis].std())
+            sp.append(pos[:, axis].std())
+            tv.append(correlation_time(vel[:, axis]))
+            tp.append(correlation_time(pos[:, axis]))
+            for lag, seen in increments.items():
+                k = round(lag / DT)
+                seen.append(float((vel[k:, axis] - vel[:-k, axis]).std()))
+    print(f"velocity sigma {np.mean(sv):.3f} m/s tau {np.mean(tv):.2f} s; position sigma {np.mean(sp):.4f} m "
+          f"tau {np.mean(tp):.2f} s; increments " + " ".join(f"{k}: {np.mean(v):.4f}" for k, v in increments.items()))
+    assert 0.060 <= np.mean(sv) <= 0.080
+    assert 0.023 <= np.mean(sp) <= 0.032
+    assert 0.6 <= np.mean(tv) <= 1.7 and 0.8 <= np.mean(tp) <= 1.7
+    for (lag, seen), measured in zip(increments.items(), (0.0158, 0.0404, 0.0871), strict=True):
+        assert np.mean(seen) == pytest.approx(measured, rel=0.25), lag
+    # the reported accuracy is the EKF's own, well below the error it describes
+    true_horizontal = math.sqrt(2.0) * float(np.mean(sp))
+    assert prof.reported_pos_m == 0.0126 and prof.reported_vel_mps == 0.0234
+    assert true_horizontal / prof.reported_pos_m > 2.5
+    assert math.sqrt(2.0) * float(np.mean(sv)) / prof.reported_vel_mps > 3.5
+
+
+def test_ardupilot_is_centimetre_grade() -> None:
+    pos, vel = run(EstimatorModel("ardupilot-sitl", seed=0), 300.0)
+    assert np.abs(pos[:, :2]).std() < 0.04 and np.abs(vel[:, :2]).std() < 0.04
+    assert PROFILES["ardupilot-sitl"].reported_pos_m == 0.03
 
 
 def test_resets_jump_the_position_and_are_counted() -> None:

@@ -116,18 +116,25 @@ def table(autopilot: str, label: str, sitl: dict[str, tuple[float, float, float]
 
 @pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
 def test_identified_loop_matches_the_sitl(autopilot: str) -> None:
-    emu_fits = fly_steps(autopilot)
+    """PX4's default estimator is PX4 SIH's EKF2 on vision as measured (velocity error sd
+    0.07 m/s, sim/estimator.py): one flight's fit is one draw (seeds 0-3 gave an east delay
+    of 0.19-0.24 s), so PX4's is the median of three flights. ArduPilot's is centimetre-grade."""
+    seeds = (0, 1, 2) if autopilot == "px4" else (0,)
+    runs = [fly_steps(autopilot, seed=seed) for seed in seeds]
     sitl = sitl_fits(autopilot)
-    table(autopilot, "default estimator", sitl, emu_fits)
+    for seed, fits in zip(seeds, runs, strict=True):
+        table(autopilot, f"default estimator, seed {seed}", sitl, fits)
     for axis in ("north", "east"):
         tau, delay, gain = sitl[axis]
-        f = emu_fits[axis]
+        med_tau = float(np.median([r[axis].response.tau_s for r in runs]))
+        med_delay = float(np.median([r[axis].response.delay_s for r in runs]))
+        med_gain = float(np.median([r[axis].gain for r in runs]))
         # (ArduCopter's east fit, 1 m/s steps only, is 0.43 s: faster than the shaper's
         # linear gain jerk / accel = 2 1/s allows; the emulator's is ~0.51 s, +20 %)
-        assert f.response.tau_s == pytest.approx(tau, rel=0.22), axis
-        assert f.response.delay_s == pytest.approx(delay, rel=0.2, abs=0.02), axis
-        assert f.gain == pytest.approx(gain, rel=0.2), axis
-        assert f.overshoot < 0.1
+        assert med_tau == pytest.approx(tau, rel=0.22), axis
+        assert med_delay == pytest.approx(delay, rel=0.2, abs=0.02), axis
+        assert med_gain == pytest.approx(gain, rel=0.2), axis
+        assert max(r[axis].overshoot for r in runs) < 0.1
 
 
 def test_px4_with_the_sih_estimator_scatters_around_the_sitl() -> None:

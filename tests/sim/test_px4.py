@@ -199,7 +199,8 @@ def test_heartbeat_rate_cannot_be_changed(lockstep: tuple[Emulator, MavClient]) 
 
 def test_estimator_status_and_odometry_report_the_accuracy(lockstep: tuple[Emulator, MavClient]) -> None:
     """ESTIMATOR_STATUS 1 Hz, ODOMETRY 30 Hz on the onboard link (facts 5.4); accuracy as
-    eph (facts 5.1) and covariance diagonals (facts 5.2); vision profile: 0.03 m / 0.03 m/s."""
+    eph (facts 5.1) and covariance diagonals (facts 5.2); vision profile: what PX4 SIH's EKF2 reported
+    on the vision bridge, 0.0126 m / 0.0234 m/s (less than its real error: sim/estimator.py)."""
     emu, c = lockstep
     c.clear()
     stream(emu, c, 2.0)
@@ -207,12 +208,12 @@ def test_estimator_status_and_odometry_report_the_accuracy(lockstep: tuple[Emula
     assert n["ESTIMATOR_STATUS"] == pytest.approx(2, abs=1)
     assert n["ODOMETRY"] == pytest.approx(60, abs=2)
     es = c.of_type("ESTIMATOR_STATUS")[-1]
-    assert es.pos_horiz_accuracy == pytest.approx(0.03) and es.flags & M.ESTIMATOR_POS_HORIZ_ABS
+    assert es.pos_horiz_accuracy == pytest.approx(0.0126) and es.flags & M.ESTIMATOR_POS_HORIZ_ABS
     od = c.of_type("ODOMETRY")[-1]
     assert (od.frame_id, od.child_frame_id, od.estimator_type) == (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_LOCAL_NED,
                                                                    M.MAV_ESTIMATOR_TYPE_AUTOPILOT)  # fmt: skip
-    assert math.sqrt(od.pose_covariance[0] + od.pose_covariance[6]) == pytest.approx(0.03, rel=1e-3)
-    assert math.sqrt(od.velocity_covariance[0] + od.velocity_covariance[6]) == pytest.approx(0.03, rel=1e-3)
+    assert math.sqrt(od.pose_covariance[0] + od.pose_covariance[6]) == pytest.approx(0.0126, rel=1e-3)
+    assert math.sqrt(od.velocity_covariance[0] + od.velocity_covariance[6]) == pytest.approx(0.0234, rel=1e-3)
     gps = c.of_type("GPS_RAW_INT")[-1]
     assert gps.h_acc == 30
 
