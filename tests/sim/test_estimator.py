@@ -55,19 +55,33 @@ def test_reporting_noise_does_not_change_the_error_process() -> None:
     assert a.pos_error == b.pos_error and a.vel_error == b.vel_error
 
 
-def test_gps_sih_statistics_match_the_measured_ekf() -> None:
-    """PX4 SIH's EKF against truth (ulog, /work/runs/px4-sysid1): velocity sigma 0.13-0.28 m/s,
-    position 0.09-0.19 m, both with correlation times of about 3-5 s."""
-    prof = PROFILES["gps-sih"]
-    no_resets = EstimatorProfile(**{**prof.__dict__, "name": "gps-sih-no-resets", "reset_rate_hz": 0.0})
+def horizontal_statistics(
+    profile: EstimatorProfile, seconds: float, seeds: int, lags: tuple[float, ...] = ()
+) -> tuple[float, float, float, float, dict[float, float]]:
+    """Means over ``seeds`` runs and both horizontal axes: velocity sigma (m/s), position
+    sigma (m), their correlation times (s), and the velocity error's increment sd over each lag."""
     sv, sp, tv, tp = [], [], [], []
-    for seed in range(3):
-        pos, vel = run(EstimatorModel(no_resets, seed=seed), 400.0)
+    increments: dict[float, list[float]] = {lag: [] for lag in lags}
+    for seed in range(seeds):
+        pos, vel = run(EstimatorModel(profile, seed=seed), seconds)
         for axis in (0, 1):
             sv.append(vel[:, axis].std())
             sp.append(pos[:, axis].std())
             tv.append(correlation_time(vel[:, axis]))
             tp.append(correlation_time(pos[:, axis]))
+            for lag, seen in increments.items():
+                k = round(lag / DT)
+                seen.append(float((vel[k:, axis] - vel[:-k, axis]).std()))
+    means = {lag: float(np.mean(seen)) for lag, seen in increments.items()}
+    return float(np.mean(sv)), float(np.mean(sp)), float(np.mean(tv)), float(np.mean(tp)), means
+
+
+def test_gps_sih_statistics_match_the_measured_ekf() -> None:
+    """PX4 SIH's EKF against truth (ulog, /work/runs/px4-sysid1): velocity sigma 0.13-0.28 m/s,
+    position 0.09-0.19 m, both with correlation times of about 3-5 s."""
+    prof = PROFILES["gps-sih"]
+    no_resets = EstimatorProfile(**{**prof.__dict__, "name": "gps-sih-no-resets", "reset_rate_hz": 0.0})
+    sv, sp, tv, tp, _ = horizontal_statistics(no_resets, 400.0, 3)
     print(f"velocity sigma {np.mean(sv):.3f} m/s tau {np.mean(tv):.1f} s; position sigma {np.mean(sp):.3f} m "
           f"tau {np.mean(tp):.1f} s (model sigma_pos {prof.sigma_pos_m:.3f})")  # fmt: skip
     assert 0.13 <= np.mean(sv) <= 0.28
@@ -83,18 +97,7 @@ def test_vision_statistics_match_the_measured_ekf_and_report_less() -> None:
     1/e times 0.7-1.7 s; velocity-error increments 0.016 / 0.040 / 0.087 m/s over 0.04 / 0.2
     / 1 s. It reported eph 0.0126 m and evh 0.0234 m/s: 3x and 4x below its real error."""
     prof = PROFILES["vision"]
-    sv, sp, tv, tp = [], [], [], []
-    increments: dict[float, list[float]] = {0.04: [], 0.2: [], 1.0: []}
-    for seed in range(4):
-        pos, vel = run(EstimatorModel(prof, seed=seed), 120.0)
-        for axis in (0, 1):
-            sv.append(vel[:, axis].std())
-            sp.append(pos[:, axis].std())
-            tv.append(correlation_time(vel[:, axis]))
-            tp.append(correlation_time(pos[:, axis]))
-            for lag, seen in increments.items():
-                k = round(lag / DT)
-                seen.append(float((vel[k:, axis] - vel[:-k, axis]).std()))
+    sv, sp, tv, tp, increments = horizontal_statistics(prof, 120.0, 4, (0.04, 0.2, 1.0))
     print(f"velocity sigma {np.mean(sv):.3f} m/s tau {np.mean(tv):.2f} s; position sigma {np.mean(sp):.4f} m "
           f"tau {np.mean(tp):.2f} s; increments " + " ".join(f"{k}: {np.mean(v):.4f}" for k, v in increments.items()))
     assert 0.060 <= np.mean(sv) <= 0.080
