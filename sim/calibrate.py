@@ -10,9 +10,9 @@ not (exit 1):
    medians of ``v_pref`` and ``pos_noise_m`` on a grid; loss |failures - 23| (the paper's
    23 of 96).
 2. **Response to force, on condition PRF**, with the base pilot of stage 1 and its N
-   trials as the reference. ``compliance_gain`` and ``distraction_gain`` on a grid
-   (``trust_loss_per_s`` 1 /s and ``distraction_tau_s`` 0.5 s stay at the values an
-   earlier three-axis calibration chose, at a 25 Hz servo); loss
+   trials as the reference. ``compliance_gain``, ``distraction_gain`` and
+   ``trust_loss_per_s`` on a grid (``distraction_tau_s`` 0.5 s stays at the value an
+   earlier calibration chose, at a 25 Hz servo); loss
    |failures - 25| / 5 (the paper's 25 of 96, in Poisson standard deviations) plus 1 for
    each of the paper's PRF-vs-N metric results the run misses: D_total PRF > N (Tukey p <
    0.05) and V_avg, T_trial, T_collision PRF vs N n.s.
@@ -26,6 +26,7 @@ point must still win.
 ``--held-out`` then flies CBF at every stage-2 point, after the choice, and prints its
 failures beside each point's loss: how far the prediction depends on parameters the
 calibration conditions cannot tell apart (the stage-2 grid is flat within the noise).
+``--held-out-within LOSS`` keeps those CBF runs to the points within LOSS of the best.
 ``--rectangle-barrier distance`` flies those CBF runs with the signed-distance box barrier
 instead of the paper's super-ellipse (a diagnosis: see the README's study section).
 ``--trust-carryover C`` runs stage 2 (and ``--held-out``) with the pilots' trust carried
@@ -61,6 +62,7 @@ __all__ = [
     "force_population",
     "held_out_failures",
     "main",
+    "points_within",
     "published_base",
     "published_force",
     "with_rectangle_barrier",
@@ -77,6 +79,7 @@ BASE_GRID: dict[str, tuple[float, ...]] = {
 FORCE_GRID: dict[str, tuple[float, ...]] = {
     "compliance_gain": (0.0, 0.25, 0.5, 0.75, 1.0),
     "distraction_gain": (1.5, 2.0, 2.5, 3.0, 3.5),
+    "trust_loss_per_s": (0.5, 1.0, 2.0, 3.0),
 }
 
 
@@ -246,6 +249,13 @@ def calibrate_force(
     return best.values, points
 
 
+def points_within(points: Sequence[GridPoint], loss: float) -> list[GridPoint]:
+    """The grid points whose loss is within ``loss`` of the best one's, in their order
+    (losses are sums of fifths and ones, so the bound allows for rounding)."""
+    best = min(gp.loss for gp in points)
+    return [gp for gp in points if gp.loss <= best + loss + 1e-9]
+
+
 def held_out_failures(
     executor: TrialExecutor,
     base: dict[str, float],
@@ -280,6 +290,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="the study's seed (0: the default study)")
     ap.add_argument("--held-out", action="store_true",
                     help="after stage 2, fly CBF at every stage-2 point (the prediction's spread)")
+    ap.add_argument("--held-out-within", type=float, default=math.inf, metavar="LOSS",
+                    help="with --held-out, fly CBF only at the points whose stage-2 loss is within LOSS of "
+                         "the best (default: every point)")  # fmt: skip
     ap.add_argument("--rectangle-barrier", choices=RECTANGLE_BARRIERS, default="super_ellipse",
                     help="the CBF box barrier of the --held-out runs (default: the paper's super-ellipse)")  # fmt: skip
     ap.add_argument("--trust-carryover", type=float, default=None, metavar="C",
@@ -288,6 +301,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.held_out and args.stage == "base":
         ap.error("--held-out needs stage 2 (--stage force or both)")
+    if not args.held_out_within >= 0.0:
+        ap.error(f"--held-out-within must be a loss >= 0, got {args.held_out_within:g}")
     fixed: dict[str, float] = {}
     if args.trust_carryover is not None:
         if not (0.0 <= args.trust_carryover <= 1.0):
@@ -313,7 +328,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             reproduced &= same
             print(f"  chosen {force}; published {published_force()}: {'reproduced' if same else 'DIFFERENT'}")
             if args.held_out:
-                print("held out, after the choice: condition CBF at every stage-2 point (the paper: 3 of 96), "
+                points = points_within(points, args.held_out_within)
+                which = "every stage-2 point"
+                if not math.isinf(args.held_out_within):
+                    which = f"the {len(points)} stage-2 points within {args.held_out_within:g} of the best loss"
+                print(f"held out, after the choice: condition CBF at {which} (the paper: 3 of 96), "
                       f"box barrier {args.rectangle_barrier}")
                 spread = held_out_failures(executor, base, points, seed=args.seed,
                                            rectangle_barrier=args.rectangle_barrier, fixed=fixed)  # fmt: skip

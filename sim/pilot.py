@@ -167,24 +167,36 @@ ranges; an even-length axis counts its lower middle):
 
   Chosen: v_pref 1.20 m/s, pos_noise 0.078 m (22 failures, loss 1; 1.15 / 0.081,
   1.15 / 0.084 and 1.30 / 0.075 tie, and the tie goes to the centre): the same point as
-  before practice was modelled (then 23 failures). Neighbours differ by up to 8 (the
-  Poisson s.d. of 23 is 4.8): the grid is noisy, and its lowest points are spread over
-  it. T_trial falls with v_pref by about 2 s per 0.15 m/s (corners and targets cap the
-  speed) and was not tuned. The crashes come mostly from noisy perception while flying
+  before practice was modelled (then 23 failures). The lowest points lie along a ridge,
+  not at random: every point flies the same subjects and seeds, and a logistic surface
+  in v_pref and pos_noise fits the 16 counts with deviance 2.1 on 13 degrees of freedom
+  (binomial, of 96), crossing 23 from about 1.15 / 0.082 to 1.25 / 0.075. One count
+  cannot fix two parameters; the tie rule takes the ridge's point at the centre. T_trial
+  falls with v_pref by about 2 s per 0.15 m/s (corners and targets cap the speed) and was
+  not tuned. The crashes come mostly from noisy perception while flying
   sideways or backwards along the east lane, and from overshoot at the corners. Earlier
   versions: at a 25 Hz servo the same count came at 1.25 / 0.072 (N crashes more at 25
   Hz); a first version with a 0.5 m minimum aim distance crashed 36/96 at 1.45 / 0.08,
   and the 1.0 m minimum, Land & Horwood's far point, brought that to 28.
 - **Stage 2, condition PRF (against stage 1's N trials) -> the response to force.**
-  ``compliance_gain`` x ``distraction_gain`` on a grid (``trust_loss_per_s`` 1 /s and
-  ``distraction_tau_s`` 0.5 s stay where an earlier three-axis grid put them, at a 25 Hz
-  servo, before compliance existed; larger trust losses always crashed PRF more);
-  ``compliance_gain`` is a fraction of the cue, from 0 (the hand yields only as its
-  spring does) to 1 (the pilot goes along with a cue it fully trusts). Loss
-  |failures - 25| / 5 (the paper's 25 of 96, in Poisson s.d.) + 1 for each PRF-vs-N
-  result of the paper the run misses (D_total PRF > N significant; V_avg, T_trial and
-  T_collision n.s.). PRF failures of 96, D_total PRF - N (m), loss (N: 22 failures)::
+  ``compliance_gain`` x ``distraction_gain`` x ``trust_loss_per_s`` on a grid
+  (``distraction_tau_s`` 0.5 s stays where an earlier three-axis grid put it, at a 25 Hz
+  servo, before compliance existed); ``compliance_gain`` is a fraction of the cue, from 0
+  (the hand yields only as its spring does) to 1 (the pilot goes along with a cue it
+  fully trusts), the ends of its prior range. Loss |failures - 25| / 5 (the paper's 25 of
+  96, in Poisson s.d.) + 1 for each PRF-vs-N result of the paper the run misses (D_total
+  PRF > N significant; V_avg, T_trial and T_collision n.s.). PRF failures of 96, D_total
+  PRF - N (m), loss (N: 22 failures)::
 
+      trust loss 0.5 /s
+      compliance | distraction gain:  1.5           2.0           2.5           3.0           3.5
+      0.0                             15 -0.64 3.0  19 +0.14 3.2  20 +0.45 2.0  24 +0.42 1.2  28 +0.34 1.6
+      0.25                            16 +0.28 2.8  16 +0.54 2.8  15 +0.60 3.0  21 +0.35 1.8  21 +0.35 1.8
+      0.5                             15 +0.13 3.0  16 +0.15 2.8  17 +0.63 2.6  20 +0.30 2.0  18 +0.45 2.4
+      0.75                            14 -0.27 3.2  16 -0.40 2.8  18 -0.03 2.4  16 +0.16 2.8  16 +0.68 2.8
+      1.0                             12 -0.26 4.6  13 -0.11 3.4  13 +0.03 3.4  15 +0.23 3.0  16 +0.02 2.8
+
+      trust loss 1 /s
       compliance | distraction gain:  1.5           2.0           2.5           3.0           3.5
       0.0                             19 +0.22 2.2  25 +0.11 1.0  24 +0.62 1.2  27 +0.56 1.4  30 +0.27 2.0
       0.25                            19 +0.25 2.2  26 +0.41 1.2  24 +0.55 1.2  25 +0.32 1.0  26 +0.50 1.2
@@ -192,16 +204,55 @@ ranges; an even-length axis counts its lower middle):
       0.75                            18 +0.15 2.4  21 +0.17 1.8  23 +0.02 1.4  24 +0.04 1.2  29 +0.52 1.8
       1.0                             15 -0.09 3.0  17 +0.01 2.6  21 +0.33 1.8  22 +0.41 1.6  27 +0.73 1.4
 
-  Chosen: compliance 0.25, distraction gain 3.0 (25 failures; D_total +0.32 m, n.s.,
-  the one miss); 0.0 / 2.0 ties at loss 1.0 and the tie goes to the centre. The first run
-  had the grid 0.25-1.0 and chose its edge, 0.25, so the 0.0 row was added and run; the
-  winner is now inside. Before practice was modelled the same grid chose 0.75 / 3.0
-  (26 failures, loss 1.2). 12 of the 25 points lose 1.0-1.4: the grid is flat within the
-  noise of one population, and the pick among its lowest points is the noise's. No
-  point gives D_total PRF > N (at most +0.73 m, p 0.06): in this model PRF's extra
-  distance comes with the extra noise of distraction, and with it extra crashes.
-- **Held out, after the choice** (``--held-out``): CBF failures of 96 at every stage-2
-  point (the paper: 3)::
+      trust loss 2 /s
+      compliance | distraction gain:  1.5           2.0           2.5           3.0           3.5
+      0.0                             24 +0.71 1.2  27 +0.50 1.4  30 +0.41 2.0  30 +0.54 2.0  43 +1.06 4.6
+      0.25                            24 +0.16 1.2  27 +0.52 1.4  28 +0.04 1.6  34 +0.37 2.8  39 +0.82 3.8
+      0.5                             23 +0.70 1.4  25 +0.59 1.0  29 +0.67 1.8  29 +1.31 1.8  38 +0.95 3.6
+      0.75                            21 +0.41 1.8  24 +0.53 1.2  29 +1.50 1.8  32 +0.87 2.4  40 +0.72 4.0
+      1.0                             22 +0.34 1.6  21 +0.96 1.8  27 +0.76 1.4  28 +1.11 0.6  32 +1.48 2.4
+
+      trust loss 3 /s
+      compliance | distraction gain:  1.5           2.0           2.5           3.0           3.5
+      0.0                             27 +0.67 1.4  27 +0.56 1.4  29 +0.64 1.8  39 +0.87 2.8  43 +1.67 4.6
+      0.25                            24 +0.48 1.2  28 +0.71 1.6  33 +0.41 2.6  39 +1.04 3.8  45 +1.37 6.0
+      0.5                             25 +0.58 1.0  28 +0.75 1.6  32 +0.25 2.4  33 +1.18 2.6  45 +0.91 5.0
+      0.75                            25 +0.14 1.0  28 +0.60 1.6  33 +0.39 2.6  38 +0.92 3.6  43 +0.82 4.6
+      1.0                             23 +0.70 1.4  27 +0.59 1.4  28 +1.23 1.6  40 +1.69 4.0  46 +1.83 5.2
+
+  Chosen: compliance 1.0, distraction gain 3.0, trust loss 2 /s (28 failures; D_total
+  +1.11 m, p 0.029, and V_avg, T_trial, T_collision n.s.: no miss; loss 0.6, the only
+  point below 1.0). It is the only point of the 100 where D_total PRF > N is significant
+  beside the other three, so the pick rests on one significance test at one point: five
+  points lose 1.0 and eleven 1.2. Its compliance is at the top of the prior range, where
+  the pilot goes fully along with a cue it trusts. The trust-loss 1 /s slice is the
+  previous, two-axis grid, point for point (it held trust loss at 1 /s and chose
+  compliance 0.25 / distraction 3.0, 25 failures, D_total +0.32 m n.s., loss 1.0); the
+  three-axis grid (stop 32) was run because ``python -m sim.reach`` had shown that
+  trust loss 2 /s fits PRF better. Larger trust losses crash PRF more, and D_total PRF >
+  N comes with them: PRF's extra distance rises with trust loss and distraction, as its
+  crashes do. Before practice was modelled the two-axis grid chose 0.75 / 3.0 (26
+  failures, loss 1.2).
+- **Held out, after the choice** (``--held-out``; ``--held-out-within 0.6`` flies only
+  the points near the best): CBF failures of 96 at the 17 stage-2 points within 0.6 of
+  the best loss (the paper: 3). compliance / distraction gain / trust loss (/s): loss,
+  CBF failures::
+
+      1.0  / 3.0 / 2    0.6   15 (chosen)
+      0.0  / 2.0 / 1    1.0   19        0.0  / 1.5 / 2    1.2   20
+      0.25 / 3.0 / 1    1.0   20        0.0  / 2.5 / 1    1.2   18
+      0.5  / 1.5 / 3    1.0   20        0.0  / 3.0 / 0.5  1.2   18
+      0.5  / 2.0 / 2    1.0   21        0.25 / 1.5 / 2    1.2   20
+      0.75 / 1.5 / 3    1.0   14        0.25 / 1.5 / 3    1.2   23
+                                        0.25 / 2.0 / 1    1.2   15
+                                        0.25 / 2.5 / 1    1.2   14
+                                        0.25 / 3.5 / 1    1.2   21
+                                        0.5  / 2.5 / 1    1.2   14
+                                        0.75 / 2.0 / 2    1.2   18
+                                        0.75 / 3.0 / 1    1.2   13
+
+  And over the trust-loss 1 /s slice (the previous, two-axis calibration's grid, all 25
+  points)::
 
       compliance | distraction gain:  1.5  2.0  2.5  3.0  3.5
       0.0                             18   19   18   23   22
@@ -210,32 +261,37 @@ ranges; an even-length axis counts its lower middle):
       0.75                            11   12   12   13   16
       1.0                             11   11   12   13   12
 
-  PRF cannot tell these points apart (above), but CBF's prediction moves from 11 to 23
-  with them: compliance is what decides how far a pilot follows the CBF's push, and
-  PRF's failures hardly depend on it. Over the 12 points within 0.4 of the best loss,
-  CBF is predicted at 12-23 failures. The paper's 3 is below every point.
+  PRF cannot tell these points apart well (above), but CBF's prediction moves from 13 to
+  23 over the 17 near-best points and from 11 to 23 over the slice: compliance is what
+  decides how far a pilot follows the CBF's push, and PRF's failures hardly depend on it.
+  The paper's 3 is below every point.
 
-  Why no point gets near 3 (the report's crash table, after the choice): 12 of CBF's 20
-  crashes are into the central block with no force at impact (9 on its long east side),
-  though in 11 of them the force had been at least 0.27 N, in 7 of them 2.9 N or more,
-  over the last 0.5 s. As the approach speeds up,
-  the paper's super-ellipse row credits the barrier's curvature as braking and stops
-  asking for any (``companion/barriers.py``): the cue lasts a few tenths of a second
-  before impact, and these pilots follow it too little and too late. A pilot that
-  follows it fully and at once does avoid most of them (``python -m sim.reach``: the
-  family's setting most favourable to the CBF fails 4 times under this barrier), but
-  then it follows PRF too, and PRF fails 5 times, not 25. Over a 25-setting grid of
-  compliance, trust loss and distraction (``python -m sim.reach``; README, "What the
-  pilot family can reach") PRF's and CBF's failures move together (r = 0.91): every
-  setting with PRF at 20 or more has CBF at 12 or more. With the distance barrier they
-  come loose (r = 0.68; one setting reproduces 6 of 7 findings), but a calibration on
-  PRF alone does not choose that setting.
-  With only the box barrier changed to the signed distance (``--rectangle-barrier
-  distance``, this population, nothing of the pilot changed) CBF failed 10 times, none
-  without force at impact; with the vehicle flying the safe command (filter mode) 0.
-  That was run after CBF's results were seen, so it is a diagnosis, not a prediction;
-  the study flies the paper's super-ellipse. The held-out spread with the distance
-  barrier (``--held-out --rectangle-barrier distance``), CBF failures of 96::
+  Why no point gets near 3 (the report's crash table, after the choice): 11 of CBF's 15
+  crashes are into the central block, and 10 of those have no force at impact. In 5 of
+  them the force had been 3.0-3.7 N over the last 0.5 s; the other 5 (4 of them subject
+  8's) had no force at all over that time. 7 of the 15 are subject 8's, in the 8 trials
+  of its first block. As the approach speeds up, the paper's
+  super-ellipse row credits the barrier's curvature as braking and stops asking for any
+  (``companion/barriers.py``): the cue lasts a few tenths of a second before impact, or
+  never comes, and these pilots follow it too little and too late. A pilot that follows
+  it fully and at once does avoid most of them (``python -m sim.reach``: the family's
+  setting most favourable to the CBF fails 4 times under this barrier), but then it
+  follows PRF too, and PRF fails 5 times, not 25. Over a 25-setting grid of compliance,
+  trust loss and distraction (``python -m sim.reach``; README, "What the pilot family can
+  reach") PRF's and CBF's failures move together (r = 0.91): every setting with PRF at 20
+  or more has CBF at 12 or more. With the distance barrier they come loose (r = 0.68; one
+  setting, compliance 1.0 / trust loss 2 /s / distraction 2.0, reproduces 6 of 7
+  findings; the calibration chose its neighbour, distraction 3.0). With only the box
+  barrier changed to the signed distance (``--rectangle-barrier distance``, this
+  population, nothing of the pilot changed) CBF failed 6 times, none without force at
+  impact, and 5 of the 7 findings reproduce; with the vehicle flying the safe command
+  (filter mode: no force, so no response to it) 0. That was run after CBF's results were
+  seen, so it is a diagnosis, not a prediction; the study flies the paper's
+  super-ellipse. The held-out spread with the distance barrier at the 17 near-best
+  points (``--held-out --held-out-within 0.6 --rectangle-barrier distance``), CBF
+  failures of 96: 6 at the chosen point; 9, 9, 9, 10 and 12 at the five points that lose
+  1.0 (under the super-ellipse 14-21); 13 at 0.0 / 1.5 / 2 (loss 1.2). Over the
+  trust-loss 1 /s slice (at the two-axis calibration)::
 
       compliance | distraction gain:  1.5  2.0  2.5  3.0  3.5
       0.0                             12   12   12   12   12
@@ -309,11 +365,11 @@ class ForceResponse:
     cocontraction_relax_s: float = 1.0
     expectation_tau_s: float = 1.0
     correction_gain: float = 1.0
-    compliance_gain: float = 0.25
+    compliance_gain: float = 1.0
     correction_delay_s: float = 0.15
     correction_build_s: float = 0.2
     trust_initial: float = 1.0
-    trust_loss_per_s: float = 1.0
+    trust_loss_per_s: float = 2.0
     trust_gain_per_s: float = 0.5
     notice_n: float = 0.25
     explain_horizon_s: float = 3.0
@@ -352,11 +408,11 @@ _FR = ForceResponse()
 #: inside (Spacek 2005, J Transp Eng 131:669), and walkers keep a "shy distance" of about
 #: 0.3-0.45 m from walls (Fruin 1971, "Pedestrian planning and design"), which 0.2 m
 #: would give (0.38 m at the corners). Tried at 0.2 m (a diagnosis; the README's study
-#: section): PRF's distance over N's rose to +0.2 to +1.3 m over the first 20 points of
-#: the stage-2 grid (significant at one), but PRF's extra time came with it (T_trial PRF >
+#: section, on the two-axis stage 2): PRF's distance over N's rose to +0.2 to +1.3 m over
+#: the first 20 points of that grid (significant at one), but PRF's extra time came with it (T_trial PRF >
 #: N significant at 14 of them, where the paper has n.s.); the base pilot's fit moved to
 #: its grid's corner (1.30 m/s / 0.075 m, N 23 failures, on a grid whose neighbours
-#: differ by up to 11), and stage 2's best loss was 1.2 (the published point's 1.0). Not
+#: differ by up to 11), and stage 2's best loss was 1.2 (the then published point's 1.0). Not
 #: adopted.
 ROUTE_CLEARANCE_COST_M = 0.6
 

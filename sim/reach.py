@@ -22,7 +22,7 @@ published point (or, without it in the list, the best-fitting setting; loss with
 ``--rectangle-barrier distance`` flies CBF with the signed-distance box.
 
 Each setting costs about two thirds of a default study (PRF and CBF, 192 trials): the
-default list took 260 s on 2 cores here, a 25-setting grid 1,127 s.
+default list took 260-450 s on 2 cores here, a 25-setting grid 1,127 s.
 """
 
 from __future__ import annotations
@@ -63,18 +63,20 @@ __all__ = [
 ]
 
 #: A setting "fits PRF about as well as the published point" when its stage-2 loss is at
-#: most this much above the published point's (the calibration's own flatness: 12 of the
-#: 25 stage-2 points lie within 0.4 of the best; see :mod:`sim.pilot`).
+#: most this much above the published point's (the calibration's own flatness: on the
+#: two-axis stage-2 grid 12 of 25 points lay within 0.4 of the best; on the three-axis
+#: grid 6 of 100 lie within 0.4 and 17 within 0.6; see :mod:`sim.pilot`).
 LOSS_SLACK = 0.4
 
-#: (name, ForceResponse values replaced): from the published point towards the pilot
-#: most favourable to the CBF; the remaining values stay as published.
+#: (name, ForceResponse values replaced): the published point, the previous calibration
+#: (stage 2 on two axes, trust loss held at 1 /s), then towards the pilot most favourable
+#: to the CBF; the remaining values stay as published.
 SETTINGS: tuple[tuple[str, dict[str, float]], ...] = (
     ("published", {}),
-    ("compliant", {"compliance_gain": 1.0}),
-    ("compliant, trust lost fast", {"compliance_gain": 1.0, "trust_loss_per_s": 2.0}),
-    ("compliant, trust lost slowly", {"compliance_gain": 1.0, "trust_loss_per_s": 0.25}),
-    ("compliant, trust never lost", {"compliance_gain": 1.0, "trust_loss_per_s": 0.0}),
+    ("previous (two-axis) calibration", {"compliance_gain": 0.25, "trust_loss_per_s": 1.0}),
+    ("trust lost at 1 /s", {"trust_loss_per_s": 1.0}),
+    ("trust lost slowly", {"trust_loss_per_s": 0.25}),
+    ("trust never lost", {"trust_loss_per_s": 0.0}),
     ("most favourable to CBF", {"compliance_gain": 1.0, "trust_loss_per_s": 0.0, "cocontraction_gain": 0.0,
                                 "correction_delay_s": 0.10, "correction_build_s": 0.05}),
 )  # fmt: skip

@@ -20,6 +20,7 @@ from sim.calibrate import (
     force_population,
     held_out_failures,
     main,
+    points_within,
     published_base,
     published_force,
 )
@@ -216,3 +217,16 @@ def test_a_bad_trust_carryover_is_refused(capsys: pytest.CaptureFixture[str]) ->
     with pytest.raises(SystemExit):
         main(["--stage", "force", "--trust-carryover", "1.5"])
     assert "--trust-carryover must be in [0, 1], got 1.5" in capsys.readouterr().err
+
+
+def test_the_held_out_runs_can_keep_to_the_points_near_the_best_loss(capsys: pytest.CaptureFixture[str]) -> None:
+    """``--held-out-within LOSS``: only the points within LOSS of the best, in grid order."""
+    points = [GridPoint({"compliance_gain": c}, loss, "") for c, loss in ((0.0, 1.6), (0.5, 0.6), (1.0, 1.0))]
+    assert points_within(points, 0.4) == [points[1], points[2]]
+    assert points_within(points, 0.0) == [points[1]]
+    # 0.6 + 0.4 lands on 1.0 only up to rounding; a loss of exactly 1.0 is within it
+    assert points_within([GridPoint({}, 3 / 5, ""), GridPoint({}, 1.0, "")], 0.4)[1].loss == 1.0
+    assert points_within(points, float("inf")) == points
+    with pytest.raises(SystemExit):
+        main(["--stage", "force", "--held-out", "--held-out-within", "-1"])
+    assert "--held-out-within must be a loss >= 0, got -1" in capsys.readouterr().err
