@@ -82,12 +82,12 @@ def test_gps_sih_statistics_match_the_measured_ekf() -> None:
     prof = PROFILES["gps-sih"]
     no_resets = EstimatorProfile(**{**prof.__dict__, "name": "gps-sih-no-resets", "reset_rate_hz": 0.0})
     sv, sp, tv, tp, _ = horizontal_statistics(no_resets, 400.0, 3)
-    print(f"velocity sigma {np.mean(sv):.3f} m/s tau {np.mean(tv):.1f} s; position sigma {np.mean(sp):.3f} m "
-          f"tau {np.mean(tp):.1f} s (model sigma_pos {prof.sigma_pos_m:.3f})")  # fmt: skip
-    assert 0.13 <= np.mean(sv) <= 0.28
-    assert 0.09 <= np.mean(sp) <= 0.19
-    assert 2.5 <= np.mean(tv) <= 5.0 and 2.5 <= np.mean(tp) <= 5.5
-    assert np.mean(sp) == pytest.approx(prof.sigma_pos_m, rel=0.25)
+    print(f"velocity sigma {sv:.3f} m/s tau {tv:.1f} s; position sigma {sp:.3f} m "
+          f"tau {tp:.1f} s (model sigma_pos {prof.sigma_pos_m:.3f})")  # fmt: skip
+    assert 0.13 <= sv <= 0.28
+    assert 0.09 <= sp <= 0.19
+    assert 2.5 <= tv <= 5.0 and 2.5 <= tp <= 5.5
+    assert sp == pytest.approx(prof.sigma_pos_m, rel=0.25)
     assert prof.reported_pos_m == 0.29 and prof.reported_vel_mps == 0.135
 
 
@@ -98,18 +98,18 @@ def test_vision_statistics_match_the_measured_ekf_and_report_less() -> None:
     / 1 s. It reported eph 0.0126 m and evh 0.0234 m/s: 3x and 4x below its real error."""
     prof = PROFILES["vision"]
     sv, sp, tv, tp, increments = horizontal_statistics(prof, 120.0, 4, (0.04, 0.2, 1.0))
-    print(f"velocity sigma {np.mean(sv):.3f} m/s tau {np.mean(tv):.2f} s; position sigma {np.mean(sp):.4f} m "
-          f"tau {np.mean(tp):.2f} s; increments " + " ".join(f"{k}: {np.mean(v):.4f}" for k, v in increments.items()))
-    assert 0.060 <= np.mean(sv) <= 0.080
-    assert 0.023 <= np.mean(sp) <= 0.032
-    assert 0.6 <= np.mean(tv) <= 1.7 and 0.8 <= np.mean(tp) <= 1.7
+    print(f"velocity sigma {sv:.3f} m/s tau {tv:.2f} s; position sigma {sp:.4f} m "
+          f"tau {tp:.2f} s; increments " + " ".join(f"{k}: {v:.4f}" for k, v in increments.items()))
+    assert 0.060 <= sv <= 0.080
+    assert 0.023 <= sp <= 0.032
+    assert 0.6 <= tv <= 1.7 and 0.8 <= tp <= 1.7
     for (lag, seen), measured in zip(increments.items(), (0.0158, 0.0404, 0.0871), strict=True):
-        assert np.mean(seen) == pytest.approx(measured, rel=0.25), lag
+        assert seen == pytest.approx(measured, rel=0.25), lag
     # the reported accuracy is the EKF's own, well below the error it describes
-    true_horizontal = math.sqrt(2.0) * float(np.mean(sp))
+    true_horizontal = math.sqrt(2.0) * sp
     assert prof.reported_pos_m == 0.0126 and prof.reported_vel_mps == 0.0234
     assert true_horizontal / prof.reported_pos_m > 2.5
-    assert math.sqrt(2.0) * float(np.mean(sv)) / prof.reported_vel_mps > 3.5
+    assert math.sqrt(2.0) * sv / prof.reported_vel_mps > 3.5
 
 
 def test_ardupilot_is_centimetre_grade() -> None:
