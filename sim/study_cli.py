@@ -75,6 +75,17 @@ def register(subparsers: Any) -> None:
     p.set_defaults(func=run)
 
 
+def _device_text(params: CoreParams) -> str:
+    """The CBF's gain p and force gain K_f, and whether they are the service's defaults
+    (the paper reports neither; ``python -m sim.device`` flies CBF over a grid of both)."""
+    default = CoreParams()
+    text = f"p {params.cbf.p:g} 1/s, K_f {params.force.k_f:g} N per m/s^2"
+    if (params.cbf.p, params.force.k_f) == (default.cbf.p, default.force.k_f):
+        return text + " (the service's defaults; the paper reports neither)"
+    return (text + f" (changed from the service's p {default.cbf.p:g}, K_f {default.force.k_f:g}; the paper reports "
+            "neither: CBF's findings are predictions for this device only if it was not chosen by them)")
+
+
 def _params(args: argparse.Namespace) -> CoreParams:
     """The study's core parameters: :func:`sim.study.study_params`, then ``--params``
     (a TOML over the core's defaults; passivity stays off unless it sets it), then the flags."""
@@ -234,6 +245,7 @@ def run(args: argparse.Namespace) -> int:
             "rectangle barrier": "the paper's super-ellipse"
             if config.params.cbf.rectangle_barrier == "super_ellipse"
             else f"{config.params.cbf.rectangle_barrier} (not the paper's super-ellipse)",
+            "CBF device": _device_text(config.params),
             "force response": "as published (calibrated on PRF)"
             if not force_changes
             else "changed from the published: " + ", ".join(f"{k} {v:g}" for k, v in force_changes.items())

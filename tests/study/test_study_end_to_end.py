@@ -12,6 +12,7 @@ import pytest
 
 from companion.cli import main
 from companion.feedback import Condition
+from companion.params import CoreParams
 from sim.calibrate import force_population
 from sim.pilot import ForceResponse, Population
 from sim.study import (
@@ -27,6 +28,7 @@ from sim.study import (
     run_trial,
     trial_specs,
 )
+from sim.study_cli import _device_text
 
 SERVO_HZ = CALIBRATED_SERVO_HZ  # the default rates: fast enough for the test suite
 PHYSICS_HZ = CALIBRATED_PHYSICS_HZ
@@ -72,10 +74,21 @@ def test_cli_small_study_writes_table_and_report(tmp_path: Path) -> None:
     assert report.count("| calibration conditions |") == 1 and "## Calibration fit" in report
     assert "| base pilot medians: v_pref 1.2, pos_noise_m 0.078 | N |" in report
     assert "- **passivity controller**: off (the paper's rendering, as calibrated)" in report
+    assert ("- **CBF device**: p 2 1/s, K_f 1.5 N per m/s^2 (the service's defaults; the paper reports "
+            "neither)") in report  # fmt: skip
     for fig in ("fig3_failures.png", "fig4_metrics.png"):
         data = (out / fig).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
     assert (out / "subjects.csv").read_text().count("\n") == 3
+
+
+def test_the_report_names_a_cbf_device_other_than_the_services() -> None:
+    """The paper gives neither p nor K_f; a study flown with other values says so, and
+    that its CBF findings are predictions only for a device not chosen by them."""
+    changed = _device_text(CoreParams().with_updates(cbf={"p": 4.0}, force={"k_f": 3.0}))
+    assert changed == ("p 4 1/s, K_f 3 N per m/s^2 (changed from the service's p 2, K_f 1.5; the paper reports "
+                       "neither: CBF's findings are predictions for this device only if it was not chosen by them)")
+    assert _device_text(CoreParams()).endswith("(the service's defaults; the paper reports neither)")
 
 
 def test_cli_study_with_a_changed_force_response_says_it_is_not_calibrated(tmp_path: Path) -> None:
