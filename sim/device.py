@@ -28,7 +28,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
-from companion.errors import ConfigError
 from companion.feedback import Condition
 from companion.params import RECTANGLE_BARRIERS
 from sim.calibrate import base_population, published_base
@@ -111,10 +110,7 @@ def device_sweep(
     each point replaces its CBF's ``p``, box barrier and ``k_f`` in ``config.params``."""
     if config is None:
         config = StudyConfig(population=base_population(published_base()))
-    for barrier in rectangle_barriers:
-        if barrier not in RECTANGLE_BARRIERS:
-            raise ConfigError(f"rectangle barrier {barrier!r} is not one of {', '.join(RECTANGLE_BARRIERS)}")
-    # every point's parameters are validated (ConfigError) before anything is flown
+    # every point's parameters are validated (companion.errors.ConfigError) before anything is flown
     devices = [
         (barrier, float(p), float(k_f), config.params.with_updates(cbf={"p": p, "rectangle_barrier": barrier},
                                                                     force={"k_f": k_f}))

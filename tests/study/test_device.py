@@ -77,7 +77,7 @@ def test_a_bad_device_is_refused_before_anything_flies(monkeypatch: pytest.Monke
     monkeypatch.setattr(sim.device, "run_study", never)
     with pytest.raises(ConfigError, match=r"cbf\.p"):
         device_sweep(LocalExecutor(1), (2.0, -1.0), (1.5,), config=SMALL)
-    with pytest.raises(ConfigError, match="'ellipse' is not one of"):
+    with pytest.raises(ConfigError, match=r"cbf\.rectangle_barrier: 'ellipse' is not one of"):
         device_sweep(LocalExecutor(1), (2.0,), (1.5,), rectangle_barriers=("ellipse",), config=SMALL)
 
 
