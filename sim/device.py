@@ -14,6 +14,12 @@ CBF tuned that way. The grid (:data:`P_VALUES`, :data:`K_F_VALUES`) was fixed be
 was first flown. Choosing a device from the table after reading it would not be a
 prediction: the table is a sensitivity, not a fit.
 
+``--cbf-speed F1,F2`` is a what-if, not a model: CBF's pilots cruise F times faster than
+the calibrated ones (every subject's ``v_pref`` x F, for the CBF trials only; N's and
+PRF's pilots are unchanged). It measures how far a finding lies from the pilot family,
+for instance how much faster CBF's pilots would have to fly for T_trial CBF < PRF, which
+no cue in the model can bring about (a cue only slows a pilot or draws its eyes).
+
 Each point costs about a third of a default study (96 CBF trials, 17-20 s on 2 cores
 here); the default grid (6 x 3 points, the paper's super-ellipse) about 6-7 minutes.
 """
@@ -60,7 +66,8 @@ class DevicePoint:
     condition (of subjects x trials); CBF/N and CBF/PRF as text; the findings reproduced;
     and for CBF: the mean time per trial its cue was felt (s), the crashes with no force
     at impact (less than the pilots' ``notice_n``, as the report's crash table counts),
-    and the mean D_total (m) and T_trial (s) of its successful trials."""
+    and the mean D_total (m) and T_trial (s) of its successful trials; ``cbf_speed``: the
+    what-if factor on CBF's pilots' cruise speed (1: the calibrated pilots)."""
 
     rectangle_barrier: str
     p: float
@@ -72,6 +79,7 @@ class DevicePoint:
     silent_crashes: int
     d_total_m: float
     t_trial_s: float
+    cbf_speed: float = 1.0
 
 
 def parse_values(text: str, name: str) -> tuple[float, ...]:
@@ -100,30 +108,40 @@ def device_sweep(
     k_f_values: Sequence[float] = K_F_VALUES,
     *,
     rectangle_barriers: Sequence[str] = ("super_ellipse",),
+    cbf_speeds: Sequence[float] = (1.0,),
     config: StudyConfig | None = None,
     report: Callable[[str], None] = print,
 ) -> list[DevicePoint]:
-    """Fly N and PRF once, then CBF at every (barrier, p, K_f), barriers slowest, K_f
-    fastest; one :class:`DevicePoint` each.
+    """Fly N and PRF once, then CBF at every (barrier, p, K_f, speed), barriers slowest,
+    speeds fastest; one :class:`DevicePoint` each.
 
     ``config`` is the study flown (default: the default study with the published pilot);
-    each point replaces its CBF's ``p``, box barrier and ``k_f`` in ``config.params``."""
+    each point replaces its CBF's ``p``, box barrier and ``k_f`` in ``config.params``, and
+    a speed other than 1 multiplies the CBF pilots' ``v_pref`` median (a what-if: the same
+    subjects, each cruising that much faster)."""
     if config is None:
         config = StudyConfig(population=base_population(published_base()))
     # every point's parameters are validated (companion.errors.ConfigError) before anything is flown
     devices = [
-        (barrier, float(p), float(k_f), config.params.with_updates(cbf={"p": p, "rectangle_barrier": barrier},
-                                                                    force={"k_f": k_f}))
-        for barrier, p, k_f in itertools.product(rectangle_barriers, p_values, k_f_values)
+        (barrier, float(p), float(k_f), float(speed),
+         config.params.with_updates(cbf={"p": p, "rectangle_barrier": barrier}, force={"k_f": k_f}))
+        for barrier, p, k_f, speed in itertools.product(rectangle_barriers, p_values, k_f_values, cbf_speeds)
     ]  # fmt: skip
+    for speed in cbf_speeds:
+        if not (speed > 0.0 and speed < float("inf")):
+            raise ValueError(f"cbf_speeds: {speed!r} must be a finite number above 0")
     notice_n = config.population.force_response.notice_n  # the report's crash table counts as it does
     base_rows = run_study(replace(config, fly_only=(Condition.N, Condition.PRF)), executor, progress=False).rows
     report("  N: {} and PRF: {} failures of {} each".format(
         *(sum(bool(r["failed"]) for r in base_rows if r["condition"] == c) for c in ("N", "PRF")),
         config.subjects * config.trials))  # fmt: skip
     out: list[DevicePoint] = []
-    for barrier, p, k_f, params in devices:
-        rows = run_study(replace(config, params=params, fly_only=(Condition.CBF,)), executor, progress=False).rows
+    for barrier, p, k_f, speed, params in devices:
+        pop = config.population
+        if speed != 1.0:
+            pop = pop.with_updates(v_pref=(pop.v_pref[0] * speed, pop.v_pref[1]))
+        rows = run_study(replace(config, params=params, population=pop, fly_only=(Condition.CBF,)),
+                         executor, progress=False).rows  # fmt: skip
         analysis = analyse([*base_rows, *rows], ["N", "PRF", "CBF"])
         findings = judge_findings(analysis)
         crashes = [r for r in rows if r["failed"]]
@@ -134,27 +152,32 @@ def device_sweep(
             reproduced=tuple(f.key for f in findings if f.reproduced),
             cue_s=_mean(rows, "cue_judged_s"),
             silent_crashes=sum(float(r["impact_force_n"]) < notice_n for r in crashes),
-            d_total_m=_mean(successes, "d_total"), t_trial_s=_mean(successes, "t_trial"),
+            d_total_m=_mean(successes, "d_total"), t_trial_s=_mean(successes, "t_trial"), cbf_speed=speed,
         )  # fmt: skip
         out.append(point)
-        report(f"  {barrier} p {p:g} K_f {k_f:g}: CBF {point.failures['CBF']}, "
+        report(f"  {_name(point)}: CBF {point.failures['CBF']}, "
                f"{len(point.reproduced)} of 7 findings")  # fmt: skip
     return out
+
+
+def _name(d: DevicePoint) -> str:
+    what_if = f", CBF's pilots x{d.cbf_speed:g} faster (what-if)" if d.cbf_speed != 1.0 else ""
+    return f"{d.rectangle_barrier} p {d.p:g} K_f {d.k_f:g}{what_if}"
 
 
 def device_table(points: Sequence[DevicePoint]) -> list[str]:
     """Markdown lines: one row per device, then the range of CBF's failures and the
     most findings any device reproduces."""
     lines = [
-        "| box barrier | p (1/s) | K_f (N per m/s^2) | CBF failures | CBF/N | CBF/PRF | cue felt (s/trial) | "
-        "no force at impact | CBF D_total (m) | CBF T_trial (s) | findings |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| box barrier | p (1/s) | K_f (N per m/s^2) | CBF cruise (x) | CBF failures | CBF/N | CBF/PRF | "
+        "cue felt (s/trial) | no force at impact | CBF D_total (m) | CBF T_trial (s) | findings |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for d in points:
         lines.append(
-            f"| {d.rectangle_barrier} | {d.p:g} | {d.k_f:g} | {d.failures['CBF']} | {d.ratios['cbf_vs_n']} | "
-            f"{d.ratios['cbf_vs_prf']} | {d.cue_s:.1f} | {d.silent_crashes} | {d.d_total_m:.1f} | "
-            f"{d.t_trial_s:.1f} | {len(d.reproduced)}: {', '.join(d.reproduced) or 'none'} |"
+            f"| {d.rectangle_barrier} | {d.p:g} | {d.k_f:g} | {d.cbf_speed:g} | {d.failures['CBF']} | "
+            f"{d.ratios['cbf_vs_n']} | {d.ratios['cbf_vs_prf']} | {d.cue_s:.1f} | {d.silent_crashes} | "
+            f"{d.d_total_m:.1f} | {d.t_trial_s:.1f} | {len(d.reproduced)}: {', '.join(d.reproduced) or 'none'} |"
         )
     if not points:
         return lines
@@ -164,9 +187,8 @@ def device_table(points: Sequence[DevicePoint]) -> list[str]:
         "",
         f"- N {points[0].failures['N']}, PRF {points[0].failures['PRF']} failures (the paper: 23, 25). "
         f"CBF: {fewest.failures['CBF']} to {max(d.failures['CBF'] for d in points)} over these devices "
-        f"(the paper: 3); fewest at {fewest.rectangle_barrier} p {fewest.p:g} K_f {fewest.k_f:g}.",
-        f"- Most findings reproduced: {len(most.reproduced)} of 7, at {most.rectangle_barrier} p {most.p:g} "
-        f"K_f {most.k_f:g}. Never reproduced here: "
+        f"(the paper: 3); fewest at {_name(fewest)}.",
+        f"- Most findings reproduced: {len(most.reproduced)} of 7, at {_name(most)}. Never reproduced here: "
         + (", ".join(k for k, _, _ in FINDINGS if all(k not in d.reproduced for d in points)) or "none") + ".",
     ]
     return lines
@@ -181,12 +203,16 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help="CBF force gains K_f, N per m/s^2 (default: %(default)s)")  # fmt: skip
     ap.add_argument("--rectangle-barrier", default="super_ellipse", metavar="B1,B2",
                     help=f"box barriers, of {', '.join(RECTANGLE_BARRIERS)} (default: the paper's super_ellipse)")
+    ap.add_argument("--cbf-speed", default="1", metavar="F1,F2,...",
+                    help="what-if, not a model: CBF's pilots cruise F times faster (v_pref x F; N's and PRF's "
+                         "unchanged; default 1)")  # fmt: skip
     ap.add_argument("--workers", type=int, default=None, help="worker processes (default: all cores)")
     ap.add_argument("--seed", type=int, default=0, help="the study's seed (0: the default study)")
     args = ap.parse_args(argv)
     try:
         p_values = parse_values(args.p, "--p")
         k_f_values = parse_values(args.k_f, "--k-f")
+        speeds = parse_values(args.cbf_speed, "--cbf-speed")
         barriers = [b.strip() for b in args.rectangle_barrier.split(",")]
         unknown = [b for b in barriers if b not in RECTANGLE_BARRIERS]
         if unknown:
@@ -195,12 +221,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as exc:
         ap.error(str(exc))
     print(f"published pilot; CBF devices: p {args.p}, K_f {args.k_f}, box barrier {', '.join(barriers)}; "
+          f"CBF cruise x {args.cbf_speed}; "
           f"seed {args.seed}")  # fmt: skip
     executor = LocalExecutor(args.workers)
     t0 = time.perf_counter()
     try:
         config = StudyConfig(population=base_population(published_base()), seed=args.seed)
-        points = device_sweep(executor, p_values, k_f_values, rectangle_barriers=barriers, config=config)
+        points = device_sweep(executor, p_values, k_f_values, rectangle_barriers=barriers,
+                              cbf_speeds=speeds, config=config)  # fmt: skip
     finally:
         executor.close()
     print()

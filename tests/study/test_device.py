@@ -70,6 +70,31 @@ def test_the_sweep_flies_n_and_prf_once_and_cbf_per_device(monkeypatch: pytest.M
     assert lines[0].startswith("  N: ") and len(lines) == 3
 
 
+def test_a_faster_cbf_pilot_is_a_what_if_on_cbf_alone(monkeypatch: pytest.MonkeyPatch) -> None:
+    """--cbf-speed: the CBF trials fly the same subjects with v_pref's median x F (each
+    subject x F: the same draws); N and PRF keep the calibrated pilots."""
+    flown: list[StudyConfig] = []
+    real = sim.device.run_study
+
+    def recording(config: StudyConfig, *args: Any, **kwargs: Any) -> Any:
+        flown.append(config)
+        return real(config, *args, **kwargs)
+
+    monkeypatch.setattr(sim.device, "run_study", recording)
+    ex = LocalExecutor(1)
+    try:
+        points = device_sweep(ex, (2.0,), (1.5,), cbf_speeds=(1.0, 1.1), config=SMALL, report=lambda _: None)
+    finally:
+        ex.close()
+    median, sigma = SMALL.population.v_pref
+    assert flown[0].population == SMALL.population and flown[1].population == SMALL.population
+    assert flown[2].population.v_pref == pytest.approx((median * 1.1, sigma))
+    assert flown[2].population.force_response == SMALL.population.force_response
+    assert [d.cbf_speed for d in points] == [1.0, 1.1]
+    with pytest.raises(ValueError, match=r"cbf_speeds: 0\.0 must be a finite number above 0"):
+        device_sweep(ex, (2.0,), (1.5,), cbf_speeds=(0.0,), config=SMALL)
+
+
 def test_a_bad_device_is_refused_before_anything_flies(monkeypatch: pytest.MonkeyPatch) -> None:
     def never(*args: Any, **kwargs: Any) -> Any:
         raise AssertionError("flew a study")
@@ -94,11 +119,14 @@ def test_the_table_names_the_range_the_best_device_and_what_none_reproduces() ->
         _point("distance", 2.0, 1.5, 6, ("failures", "cbf_vs_prf", "prf_vs_n")),
     ]
     lines = device_table(points)
-    assert lines[2] == "| super_ellipse | 1 | 1.5 | 50 | r | q | 2.2 | 1 | 35.6 | 34.1 | 1: prf_vs_n |"
+    assert lines[2] == "| super_ellipse | 1 | 1.5 | 1 | 50 | r | q | 2.2 | 1 | 35.6 | 34.1 | 1: prf_vs_n |"
     assert "CBF: 6 to 50 over these devices (the paper: 3); fewest at distance p 2 K_f 1.5." in lines[-2]
     assert lines[-1] == ("- Most findings reproduced: 5 of 7, at super_ellipse p 4 K_f 3. "
                          "Never reproduced here: t_trial, v_avg_t_collision.")  # fmt: skip
     assert device_table([]) == lines[:2]
+    faster = device_table([replace(points[2], cbf_speed=1.03)])
+    assert "| distance | 2 | 1.5 | 1.03 | 6 |" in faster[2]
+    assert "fewest at distance p 2 K_f 1.5, CBF's pilots x1.03 faster (what-if)." in faster[-2]
 
 
 def test_the_cli_rejects_bad_values_before_flying(capsys: pytest.CaptureFixture[str]) -> None:
