@@ -10,9 +10,11 @@ barriers, and judges the seven findings at each.
 
 The pilot is the calibrated one, fitted on N and PRF before any of this was flown, so
 each row is a prediction for that device: what the model says subjects would do with a
-CBF tuned that way. The grid (:data:`P_VALUES`, :data:`K_F_VALUES`) was fixed before it
-was first flown. Choosing a device from the table after reading it would not be a
-prediction: the table is a sensitivity, not a fit.
+CBF tuned that way. Of the grid (:data:`P_VALUES`, :data:`K_F_VALUES`), p 1-4 and the
+three K_f were fixed before any of it was flown; p 6 and 8 were added after the first
+super-ellipse rows (p 1-4) were seen, to find where the trend turns. Choosing a device
+from the table after reading it would not be a prediction: the table is a sensitivity,
+not a fit.
 
 ``--cbf-speed F1,F2`` is a what-if, not a model: CBF's pilots cruise F times faster than
 the calibrated ones (every subject's ``v_pref`` x F, for the CBF trials only; N's and
@@ -51,9 +53,9 @@ __all__ = [
     "parse_values",
 ]
 
-#: CBF gains p (1/s) of the default grid: the service's 2 in the middle of a factor-4
-#: range each way (1 makes a wall's cue start 2 s before contact at a steady approach, 8
-#: a quarter of a second).
+#: CBF gains p (1/s) of the default grid: from half the service's 2 to four times it (1
+#: makes a wall's cue start 2 s before contact at a steady approach, 8 a quarter of a
+#: second).
 P_VALUES: tuple[float, ...] = (1.0, 2.0, 3.0, 4.0, 6.0, 8.0)
 #: CBF force gains K_f (N per m/s^2) of the default grid: the service's 1.5, half it and
 #: double it (at 3 the device's 3.3 N is reached by a 1.1 m/s^2 correction).
