@@ -7,6 +7,7 @@ from dataclasses import replace
 from typing import Any
 
 import pytest
+from conftest import RecordStudies
 
 import sim.device
 from companion.errors import ConfigError
@@ -33,18 +34,11 @@ def test_the_default_grid_holds_the_services_own_device() -> None:
     assert tuple(sorted(P_VALUES)) == P_VALUES and tuple(sorted(K_F_VALUES)) == K_F_VALUES
 
 
-def test_the_sweep_flies_n_and_prf_once_and_cbf_per_device(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_sweep_flies_n_and_prf_once_and_cbf_per_device(record_run_study: RecordStudies) -> None:
     """N and PRF are flown once with the study's own device; each point flies CBF alone
     with its p, K_f and barrier, and its CBF rows are those of a full study of that
     device (checked against run_study directly)."""
-    flown: list[StudyConfig] = []
-    real = sim.device.run_study
-
-    def recording(config: StudyConfig, *args: Any, **kwargs: Any) -> Any:
-        flown.append(config)
-        return real(config, *args, **kwargs)
-
-    monkeypatch.setattr(sim.device, "run_study", recording)
+    flown = record_run_study(sim.device)
     lines: list[str] = []
     ex = LocalExecutor(1)
     try:
@@ -70,17 +64,10 @@ def test_the_sweep_flies_n_and_prf_once_and_cbf_per_device(monkeypatch: pytest.M
     assert lines[0].startswith("  N: ") and len(lines) == 3
 
 
-def test_a_faster_cbf_pilot_is_a_what_if_on_cbf_alone(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_faster_cbf_pilot_is_a_what_if_on_cbf_alone(record_run_study: RecordStudies) -> None:
     """--cbf-speed: the CBF trials fly the same subjects with v_pref's median x F (each
     subject x F: the same draws); N and PRF keep the calibrated pilots."""
-    flown: list[StudyConfig] = []
-    real = sim.device.run_study
-
-    def recording(config: StudyConfig, *args: Any, **kwargs: Any) -> Any:
-        flown.append(config)
-        return real(config, *args, **kwargs)
-
-    monkeypatch.setattr(sim.device, "run_study", recording)
+    flown = record_run_study(sim.device)
     ex = LocalExecutor(1)
     try:
         points = device_sweep(ex, (2.0,), (1.5,), cbf_speeds=(1.0, 1.1), config=SMALL, report=lambda _: None)

@@ -4,9 +4,9 @@ script (sim/calibrate.py) reproducing the parameters published in sim/pilot.py."
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Any
 
 import pytest
+from conftest import RecordStudies
 
 import sim.calibrate
 from companion.feedback import Condition
@@ -155,28 +155,24 @@ def test_the_held_out_spread_flies_cbf_at_each_point_after_the_choice(monkeypatc
     assert len(lines) == 2 and all("held out" in line and "CBF failures" in line for line in lines)
 
 
-def _fly_small_and_record(monkeypatch: pytest.MonkeyPatch, small: StudyConfig) -> list[StudyConfig]:
+def _fly_small_and_record(
+    monkeypatch: pytest.MonkeyPatch, record: RecordStudies, small: StudyConfig
+) -> list[StudyConfig]:
     """Make the calibration fly ``small`` studies (its population, seed and conditions
     kept) and return the list that will hold every config it flies, in order."""
     monkeypatch.setattr(
         sim.calibrate, "_config",
         lambda pop, conds, seed: replace(small, population=pop, seed=seed, fly_only=conds),
     )  # fmt: skip
-    flown: list[StudyConfig] = []
-    real_run_study = sim.calibrate.run_study
-
-    def recording(config: StudyConfig, *args: Any, **kwargs: Any) -> Any:
-        flown.append(config)
-        return real_run_study(config, *args, **kwargs)
-
-    monkeypatch.setattr(sim.calibrate, "run_study", recording)
-    return flown
+    return record(sim.calibrate)
 
 
-def test_the_held_out_spread_can_fly_the_distance_barrier(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_held_out_spread_can_fly_the_distance_barrier(
+    monkeypatch: pytest.MonkeyPatch, record_run_study: RecordStudies
+) -> None:
     """``--held-out --rectangle-barrier distance``: the same CBF runs with the box barrier
     replaced, and nothing else (the configs flown are captured; small studies here)."""
-    flown = _fly_small_and_record(monkeypatch, StudyConfig(subjects=2, trials=1, max_trial_s=15.0))
+    flown = _fly_small_and_record(monkeypatch, record_run_study, StudyConfig(subjects=2, trials=1, max_trial_s=15.0))
     point = GridPoint({"compliance_gain": 1.0, "distraction_gain": 3.0}, 1.0, "")
     ex = LocalExecutor(1)
     try:
@@ -198,10 +194,12 @@ def test_the_held_out_spread_needs_stage_two(capsys: pytest.CaptureFixture[str])
     assert "--held-out needs stage 2" in capsys.readouterr().err
 
 
-def test_stage_two_can_hold_the_trust_carryover(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_stage_two_can_hold_the_trust_carryover(
+    monkeypatch: pytest.MonkeyPatch, record_run_study: RecordStudies
+) -> None:
     """``--trust-carryover C`` (a diagnosis): every stage-2 and held-out population carries
     trust at C and the grid is otherwise the same; small studies here, the configs captured."""
-    flown = _fly_small_and_record(monkeypatch, StudyConfig(subjects=1, trials=2, max_trial_s=8.0))
+    flown = _fly_small_and_record(monkeypatch, record_run_study, StudyConfig(subjects=1, trials=2, max_trial_s=8.0))
     monkeypatch.setattr(sim.calibrate, "FORCE_GRID", {"compliance_gain": (0.25,), "distraction_gain": (3.0,)})
     ex = LocalExecutor(1)
     try:

@@ -4,9 +4,9 @@ force (small studies here; the full default list is the README's run)."""
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Any
 
 import pytest
+from conftest import RecordStudies
 
 import sim.reach
 from companion.feedback import Condition
@@ -84,17 +84,10 @@ def test_the_default_settings_start_at_the_published_point_and_name_real_fields(
     assert favourable["compliance_gain"] == 1.0 and favourable["trust_loss_per_s"] == 0.0
 
 
-def test_reach_flies_n_once_and_each_setting_as_the_study_would(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_reach_flies_n_once_and_each_setting_as_the_study_would(record_run_study: RecordStudies) -> None:
     """N is flown once; each setting's PRF and CBF rows are those of a study of that
     setting's population (checked against run_study directly); the barrier reaches CBF."""
-    flown: list[StudyConfig] = []
-    real = sim.reach.run_study
-
-    def recording(config: StudyConfig, *args: Any, **kwargs: Any) -> Any:
-        flown.append(config)
-        return real(config, *args, **kwargs)
-
-    monkeypatch.setattr(sim.reach, "run_study", recording)
+    flown = record_run_study(sim.reach)
     settings = [("published", {}), ("compliant", {"compliance_gain": 1.0})]
     lines: list[str] = []
     ex = LocalExecutor(1)
