@@ -39,7 +39,7 @@ from typing import Any
 from companion.feedback import Condition
 from companion.params import RECTANGLE_BARRIERS
 from sim.calibrate import base_population, published_base
-from sim.findings import FINDINGS, judge_findings
+from sim.findings import FINDINGS, PATTERN_ORDERS, judge_findings, order_text
 from sim.stats import analyse
 from sim.study import LocalExecutor, StudyConfig, TrialExecutor, run_study
 
@@ -69,7 +69,12 @@ class DevicePoint:
     and for CBF: the mean time per trial its cue was felt (s), the crashes with no force
     at impact (less than the pilots' ``notice_n``, as the report's crash table counts),
     and the mean D_total (m) and T_trial (s) of its successful trials; ``cbf_speed``: the
-    what-if factor on CBF's pilots' cruise speed (1: the calibrated pilots)."""
+    what-if factor on CBF's pilots' cruise speed (1: the calibrated pilots);
+    ``order_broken``: the Tukey-pattern findings whose necessary order of condition means
+    (:func:`sim.findings.necessary_order`) this device's means break; ``t_trial_needed``:
+    the range CBF's T_trial mean (s, over subjects) would have to lie in for T_trial's
+    pattern at this point's spread, and ``t_trial_cbf_s`` that mean
+    (:class:`sim.findings.PatternCheck`)."""
 
     rectangle_barrier: str
     p: float
@@ -82,6 +87,9 @@ class DevicePoint:
     d_total_m: float
     t_trial_s: float
     cbf_speed: float = 1.0
+    order_broken: tuple[str, ...] = ()
+    t_trial_needed: tuple[float, float] | None = None
+    t_trial_cbf_s: float = float("nan")
 
 
 def parse_values(text: str, name: str) -> tuple[float, ...]:
@@ -146,6 +154,7 @@ def device_sweep(
                          executor, progress=False).rows  # fmt: skip
         analysis = analyse([*base_rows, *rows], ["N", "PRF", "CBF"])
         findings = judge_findings(analysis)
+        t_check = next(f.check for f in findings if f.key == "t_trial")
         crashes = [r for r in rows if r["failed"]]
         successes = [r for r in rows if not r["failed"]]
         point = DevicePoint(
@@ -155,6 +164,9 @@ def device_sweep(
             cue_s=_mean(rows, "cue_judged_s"),
             silent_crashes=sum(float(r["impact_force_n"]) < notice_n for r in crashes),
             d_total_m=_mean(successes, "d_total"), t_trial_s=_mean(successes, "t_trial"), cbf_speed=speed,
+            order_broken=tuple(f.key for f in findings if f.check is not None and not f.check.order_met),
+            t_trial_needed=t_check.held_range if t_check else None,
+            t_trial_cbf_s=t_check.means["CBF"] if t_check else float("nan"),
         )  # fmt: skip
         out.append(point)
         report(f"  {_name(point)}: CBF {point.failures['CBF']}, "
@@ -167,19 +179,29 @@ def _name(d: DevicePoint) -> str:
     return f"{d.rectangle_barrier} p {d.p:g} K_f {d.k_f:g}{what_if}"
 
 
+def _range_text(needed: tuple[float, float] | None) -> str:
+    if needed is None:
+        return "none"
+    lo, hi = needed
+    return f"{lo:.2f}-{hi:.2f}" if lo > float("-inf") and hi < float("inf") else (
+        f"< {hi:.2f}" if hi < float("inf") else f"> {lo:.2f}")  # fmt: skip
+
+
 def device_table(points: Sequence[DevicePoint]) -> list[str]:
     """Markdown lines: one row per device, then the range of CBF's failures and the
     most findings any device reproduces."""
     lines = [
         "| box barrier | p (1/s) | K_f (N per m/s^2) | CBF cruise (x) | CBF failures | CBF/N | CBF/PRF | "
-        "cue felt (s/trial) | no force at impact | CBF D_total (m) | CBF T_trial (s) | findings |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "cue felt (s/trial) | no force at impact | CBF D_total (m) | CBF T_trial (s) | "
+        "T_trial: CBF's mean, and the range it needs (s) | findings |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for d in points:
         lines.append(
             f"| {d.rectangle_barrier} | {d.p:g} | {d.k_f:g} | {d.cbf_speed:g} | {d.failures['CBF']} | "
             f"{d.ratios['cbf_vs_n']} | {d.ratios['cbf_vs_prf']} | {d.cue_s:.1f} | {d.silent_crashes} | "
-            f"{d.d_total_m:.1f} | {d.t_trial_s:.1f} | {len(d.reproduced)}: {', '.join(d.reproduced) or 'none'} |"
+            f"{d.d_total_m:.1f} | {d.t_trial_s:.1f} | {d.t_trial_cbf_s:.2f}: {_range_text(d.t_trial_needed)} | "
+            f"{len(d.reproduced)}: {', '.join(d.reproduced) or 'none'} |"
         )
     if not points:
         return lines
@@ -193,6 +215,10 @@ def device_table(points: Sequence[DevicePoint]) -> list[str]:
         f"- Most findings reproduced: {len(most.reproduced)} of 7, at {_name(most)}. Never reproduced here: "
         + (", ".join(k for k, _, _ in FINDINGS if all(k not in d.reproduced for d in points)) or "none") + ".",
     ]
+    for key, order in PATTERN_ORDERS.items():
+        kept = sum(key not in d.order_broken for d in points)
+        lines.append(f"- {key}: its pattern needs the condition means in the order {order_text(order)} "
+                     f"(one Tukey critical difference for every pair); kept at {kept} of {len(points)} devices.")
     return lines
 
 

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from sim.findings import judge_findings
+from sim.findings import Finding, judge_findings, order_text
 from sim.metrics import METRIC_NAMES
 from sim.stats import Analysis, analyse, failure_table, subject_means
 
@@ -173,6 +173,39 @@ def crash_anatomy(df: pd.DataFrame, conditions: Sequence[str], notice_n: float |
     return lines
 
 
+#: the Tukey-pattern metrics' names and units in the report
+_PATTERN_METRICS = {"d_total": ("D_total", "m"), "t_trial": ("T_trial", "s")}
+
+
+def _pattern_lines(findings: Sequence[Finding]) -> list[str]:
+    """For each Tukey pattern this run misses, what it would have needed of the means
+    (:class:`sim.findings.PatternCheck`): the order of the condition means, when this run
+    breaks it (then no spread could give the pattern), and, at this run's spread, the range
+    the held-out condition's mean would have to lie in."""
+    lines: list[str] = []
+    for f in findings:
+        c = f.check
+        if c is None or f.reproduced:
+            continue
+        name, unit = _PATTERN_METRICS.get(f.key, (f.key, ""))
+        means = ", ".join(f"{k} {m:.2f}" for k, m in c.means.items())
+        text = f"- {name} (this run's means {means} {unit}): "
+        if not c.order_met:
+            text += (f"the pattern needs the means in the order {order_text(c.order)} (one Tukey critical "
+                     "difference for every pair), which these break, so no spread of the data could give it. ")
+        others = " and ".join(k for k in c.means if k != c.held)
+        at = f"{'A' if not c.order_met else 'a'}t this run's critical difference ({c.critical_difference:.2f} {unit})"
+        if c.held_range is None:
+            text += f"{at}, no {c.held} mean would give it: {others} already break it."
+        else:
+            lo, hi = c.held_range
+            bound = (f"between {lo:.2f} and {hi:.2f}" if math.isfinite(lo) and math.isfinite(hi)
+                     else f"below {hi:.2f}" if math.isfinite(hi) else f"above {lo:.2f}")  # fmt: skip
+            text += f"{at} and {others} as they are, {c.held}'s mean would have to lie {bound} {unit}."
+        lines.append(text)
+    return [*lines, ""] if lines else []
+
+
 def write_report(
     rows: Sequence[Mapping[str, Any]] | pd.DataFrame,
     conditions: Sequence[str],
@@ -230,6 +263,7 @@ def write_report(
         tail = f" ({sum(f.reproduced for f in held)} of the {len(held)} held-out predictions)" if calibrated else (
             ", none of them a prediction")  # fmt: skip
         lines += ["", f"Reproduced: {sum(f.reproduced for f in findings)} of {len(findings)}{tail}.", ""]
+        lines += _pattern_lines(findings)
     if calibration_fit:
         lines += ["## Calibration fit (not evidence: these were tuned)", "",
                   "| parameter | informed by | target (paper) | this run |", "|---|---|---|---|"]  # fmt: skip

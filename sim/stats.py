@@ -40,6 +40,7 @@ __all__ = [
     "poisson_failures",
     "rm_anova",
     "subject_means",
+    "tukey_critical_difference",
     "tukey_within",
 ]
 
@@ -210,6 +211,16 @@ def tukey_within(means: pd.DataFrame, ms_error: float, df_error: float) -> tuple
             p = float(sps.studentized_range.sf(q, k, df_error)) if math.isfinite(q) else 0.0
             out.append(TukeyPair(a, b, diff, q, min(max(p, 0.0), 1.0)))
     return tuple(out)
+
+
+def tukey_critical_difference(res: AnovaResult, alpha: float = 0.05) -> float:
+    """The smallest difference of two condition means that :func:`tukey_within` calls
+    significant at ``alpha``: q(1 - alpha; k means, error df) sqrt(MS_error / n), in the
+    metric's unit (NaN without error df)."""
+    if not res.df_den > 0:
+        return math.nan
+    q = float(sps.studentized_range.ppf(1.0 - alpha, len(res.means), res.df_den))
+    return q * math.sqrt(max(res.ms_error, 0.0) / res.subjects_used)
 
 
 def rm_anova(

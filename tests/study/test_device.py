@@ -3,6 +3,7 @@ here; the full default grid is the README's run)."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from typing import Any
 
@@ -14,6 +15,8 @@ from companion.errors import ConfigError
 from companion.feedback import Condition
 from sim.calibrate import base_population, published_base
 from sim.device import K_F_VALUES, P_VALUES, DevicePoint, device_sweep, device_table, main, parse_values
+from sim.findings import judge_findings
+from sim.stats import analyse
 from sim.study import LocalExecutor, StudyConfig, run_study
 
 SMALL = StudyConfig(subjects=3, trials=1, max_trial_s=15.0, population=base_population(published_base()))
@@ -61,6 +64,11 @@ def test_the_sweep_flies_n_and_prf_once_and_cbf_per_device(record_run_study: Rec
         assert 0 <= d.silent_crashes <= d.failures["CBF"] and d.cue_s >= 0.0
     notice = SMALL.population.force_response.notice_n
     assert points[1].silent_crashes == sum(float(r["impact_force_n"]) < notice for r in direct_cbf if r["failed"])
+    direct_findings = judge_findings(analyse(direct.rows, ["N", "PRF", "CBF"]))
+    assert points[1].order_broken == tuple(f.key for f in direct_findings if f.check and not f.check.order_met)
+    t_check = next(f.check for f in direct_findings if f.key == "t_trial")  # None: 15 s trials, no successes
+    assert points[1].t_trial_needed == (t_check.held_range if t_check else None)
+    assert points[1].reproduced == tuple(f.key for f in direct_findings if f.reproduced)
     assert lines[0].startswith("  N: ") and len(lines) == 3
 
 
@@ -101,19 +109,27 @@ def _point(barrier: str, p: float, k_f: float, cbf: int, reproduced: tuple[str, 
 
 def test_the_table_names_the_range_the_best_device_and_what_none_reproduces() -> None:
     points = [
-        _point("super_ellipse", 1.0, 1.5, 50, ("prf_vs_n",)),
+        replace(_point("super_ellipse", 1.0, 1.5, 50, ("prf_vs_n",)), order_broken=("d_total",)),
         _point("super_ellipse", 4.0, 3.0, 8, ("failures", "cbf_vs_n", "cbf_vs_prf", "prf_vs_n", "d_total")),
         _point("distance", 2.0, 1.5, 6, ("failures", "cbf_vs_prf", "prf_vs_n")),
     ]
+    points[1] = replace(points[1], t_trial_needed=(31.6, 33.6), t_trial_cbf_s=34.03)
+    points[2] = replace(points[2], t_trial_needed=(-math.inf, 33.1), t_trial_cbf_s=34.0)
     lines = device_table(points)
-    assert lines[2] == "| super_ellipse | 1 | 1.5 | 1 | 50 | r | q | 2.2 | 1 | 35.6 | 34.1 | 1: prf_vs_n |"
-    assert "CBF: 6 to 50 over these devices (the paper: 3); fewest at distance p 2 K_f 1.5." in lines[-2]
-    assert lines[-1] == ("- Most findings reproduced: 5 of 7, at super_ellipse p 4 K_f 3. "
+    assert lines[2] == "| super_ellipse | 1 | 1.5 | 1 | 50 | r | q | 2.2 | 1 | 35.6 | 34.1 | nan: none | 1: prf_vs_n |"
+    assert "| 34.1 | 34.03: 31.60-33.60 | 5: failures," in lines[3] and "| 34.00: < 33.10 | 3:" in lines[4]
+    assert "CBF: 6 to 50 over these devices (the paper: 3); fewest at distance p 2 K_f 1.5." in lines[-4]
+    assert lines[-3] == ("- Most findings reproduced: 5 of 7, at super_ellipse p 4 K_f 3. "
                          "Never reproduced here: t_trial, v_avg_t_collision.")  # fmt: skip
+    assert lines[-2:] == [
+        "- d_total: its pattern needs the condition means in the order CBF < PRF, N < PRF (one Tukey critical "
+        "difference for every pair); kept at 2 of 3 devices.",
+        "- t_trial: its pattern needs the condition means in the order CBF < N < PRF (one Tukey critical "
+        "difference for every pair); kept at 3 of 3 devices."]  # fmt: skip
     assert device_table([]) == lines[:2]
     faster = device_table([replace(points[2], cbf_speed=1.03)])
     assert "| distance | 2 | 1.5 | 1.03 | 6 |" in faster[2]
-    assert "fewest at distance p 2 K_f 1.5, CBF's pilots x1.03 faster (what-if)." in faster[-2]
+    assert "fewest at distance p 2 K_f 1.5, CBF's pilots x1.03 faster (what-if)." in faster[-4]
 
 
 def test_the_cli_rejects_bad_values_before_flying(capsys: pytest.CaptureFixture[str]) -> None:

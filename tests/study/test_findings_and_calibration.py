@@ -3,10 +3,14 @@ script (sim/calibrate.py) reproducing the parameters published in sim/pilot.py."
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 
+import numpy as np
+import pandas as pd
 import pytest
 from conftest import RecordStudies
+from scipy import stats as sps
 
 import sim.calibrate
 from companion.feedback import Condition
@@ -24,8 +28,18 @@ from sim.calibrate import (
     published_base,
     published_force,
 )
-from sim.findings import judge_findings
-from sim.stats import Analysis, AnovaResult, PoissonResult, RateRatio, TukeyPair
+from sim.findings import _PATTERNS as PATTERNS
+from sim.findings import PATTERN_ORDERS, held_out_range, judge_findings, necessary_order, order_text
+from sim.report import _pattern_lines
+from sim.stats import (
+    Analysis,
+    AnovaResult,
+    PoissonResult,
+    RateRatio,
+    TukeyPair,
+    tukey_critical_difference,
+    tukey_within,
+)
 from sim.study import LocalExecutor, StudyConfig, run_study
 
 CONDS = ("N", "PRF", "CBF")
@@ -88,6 +102,80 @@ def test_each_finding_fails_on_its_own_miss() -> None:
         "failures", "cbf_vs_n"]  # fmt: skip
     with pytest.raises(ValueError, match="missing"):
         judge_findings(replace(paper, conditions=("N", "CBF")))
+
+
+def test_a_tukey_pattern_orders_the_means_it_needs() -> None:
+    """One critical difference H for every pair: a pair that must differ and a pair that
+    must not, sharing a condition, order the third (worked by hand)."""
+    # T_trial: PRF - CBF > H and |PRF - N| < H give N > PRF - H > CBF; |N - CBF| < H gives N < CBF + H < PRF
+    assert PATTERN_ORDERS["t_trial"] == (("CBF", "N"), ("CBF", "PRF"), ("N", "PRF"))
+    assert order_text(PATTERN_ORDERS["t_trial"]) == "CBF < N < PRF"
+    # D_total: PRF above both, and N vs CBF n.s. orders nothing more
+    assert PATTERN_ORDERS["d_total"] == (("CBF", "PRF"), ("N", "PRF"))
+    assert order_text(PATTERN_ORDERS["d_total"]) == "CBF < PRF, N < PRF"
+    # the n.s. pair shares the lower member: C < A; shares the upper one: B < C
+    assert necessary_order([("A", "B", 1)], [("B", "C")]) == (("B", "A"), ("C", "A"))
+    assert necessary_order([("A", "B", 1)], [("A", "C")]) == (("B", "A"), ("B", "C"))
+    # nothing shared: only the differing pair; two differing pairs chain by transitivity
+    assert necessary_order([("A", "B", 1)], [("C", "D")]) == (("B", "A"),)
+    assert necessary_order([("A", "B", 1), ("C", "A", 1)], []) == (("A", "C"), ("B", "A"), ("B", "C"))
+    assert order_text((("A", "C"), ("B", "A"), ("B", "C"))) == "B < A < C"
+
+
+def test_the_held_out_condition_gets_the_range_its_mean_would_need() -> None:
+    """At a critical difference H, with the other means fixed (worked by hand)."""
+    t_trial, d_total = PATTERNS["t_trial"], PATTERNS["d_total"]
+    # T_trial: CBF < PRF - H, and within H of N
+    assert held_out_range(t_trial, {"N": 34.0, "PRF": 36.0}, 2.4, "CBF") == pytest.approx((31.6, 33.6))
+    # PRF already differs from N by more than H: no CBF mean gives the pattern
+    assert held_out_range(t_trial, {"N": 34.0, "PRF": 36.5}, 2.4, "CBF") is None
+    # D_total: PRF - N = 1.1 < H = 1.3 breaks it whatever CBF does; at H = 1 CBF must lie in (N - 1, PRF - 1)
+    assert held_out_range(d_total, {"N": 35.7, "PRF": 36.8}, 1.3, "CBF") is None
+    assert held_out_range(d_total, {"N": 35.7, "PRF": 36.8}, 1.0, "CBF") == pytest.approx((34.7, 35.8))
+    # bounds that cross: A must exceed B by H and stay within H of C, far below B
+    assert held_out_range(((("A", "B", 1),), (("A", "C"),)), {"B": 10.0, "C": 0.0}, 1.0, "A") is None
+    assert held_out_range(((("A", "B", 1),), ()), {"B": 10.0}, 1.0, "A") == (11.0, math.inf)
+
+
+def test_the_critical_difference_is_where_tukey_turns_significant() -> None:
+    res = AnovaResult("t_trial", 5.0, 2, 22, 0.01, {"N": 0.0, "PRF": 0.0, "CBF": 0.0}, {}, 12, 1.0)
+    h = tukey_critical_difference(res)
+    assert h == pytest.approx(3.553 * math.sqrt(1.0 / 12), abs=0.003)  # q(0.95; 3, 22) = 3.553 (tables)
+    rng = np.random.default_rng(0)
+    base = rng.normal(size=12)
+    for step, significant in ((h * 1.001, True), (h * 0.999, False)):
+        frame = pd.DataFrame({"N": base, "PRF": base + step, "CBF": base + 0.5 * step})
+        pair = next(t for t in tukey_within(frame, 1.0, 22) if {t.a, t.b} == {"N", "PRF"})
+        assert pair.significant is significant
+    assert math.isnan(tukey_critical_difference(replace(res, df_den=0.0)))
+
+
+def test_a_missed_pattern_is_told_what_it_needed_of_the_means() -> None:
+    paper = the_paper()
+    findings = {f.key: f for f in judge_findings(paper)}
+    check = findings["t_trial"].check
+    assert check is not None and check.order_met and check.held == "CBF"
+    assert check.means == {"N": 33.0, "PRF": 34.0, "CBF": 31.0}
+    assert findings["cbf_vs_n"].check is None
+    assert _pattern_lines(list(findings.values())) == []  # every pattern reproduced: nothing to explain
+    # CBF's trials 0.4 s longer than N's, H = 2.4 s: out of reach whatever the spread
+    ms_error = 12 * (2.4 / sps.studentized_range.ppf(0.95, 3, 22)) ** 2
+    slow = replace(paper.anovas["t_trial"], p=0.1, ms_error=ms_error, means={"N": 34.0, "PRF": 36.0, "CBF": 34.4})
+    broken = {f.key: f for f in judge_findings(replace(paper, anovas={**paper.anovas, "t_trial": slow}))}
+    check = broken["t_trial"].check
+    assert check is not None and not check.order_met and check.critical_difference == pytest.approx(2.4)
+    assert check.held_range == pytest.approx((31.6, 33.6))
+    assert not broken["t_trial"].reproduced and broken["d_total"].reproduced
+    assert _pattern_lines(list(broken.values())) == [
+        "- T_trial (this run's means N 34.00, PRF 36.00, CBF 34.40 s): the pattern needs the means in the order "
+        "CBF < N < PRF (one Tukey critical difference for every pair), which these break, so no spread of the "
+        "data could give it. At this run's critical difference (2.40 s) and N and PRF as they are, CBF's mean "
+        "would have to lie between 31.60 and 33.60 s.", ""]  # fmt: skip
+    # PRF over N by more than H: no CBF mean would do
+    wide = replace(slow, means={"N": 34.0, "PRF": 36.6, "CBF": 33.0})
+    lines = _pattern_lines(judge_findings(replace(paper, anovas={**paper.anovas, "t_trial": wide})))
+    assert lines[0] == ("- T_trial (this run's means N 34.00, PRF 36.60, CBF 33.00 s): at this run's critical "
+                        "difference (2.40 s), no CBF mean would give it: N and PRF already break it.")  # fmt: skip
 
 
 def test_the_calibration_script_reproduces_the_published_parameters() -> None:
