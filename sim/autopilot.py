@@ -490,6 +490,11 @@ class AutopilotBase:
         lvn, lve = fr.vector_to_local(vn, ve)
         return ln, le, d, lvn, lve, vd
 
+    def _truth_velocity_local(self) -> tuple[float, float, float]:
+        """True velocity (north, east, down) m/s in the local frame (the estimator's motion part)."""
+        _, _, _, vn, ve, vd = self.truth_local()
+        return vn, ve, vd
+
     def estimate_local(self) -> tuple[float, float, float, float, float, float]:
         """The autopilot's estimate: (north, east, down) m and velocity m/s, local frame."""
         n, e, d, vn, ve, vd = self.truth_local()
@@ -618,7 +623,8 @@ class AutopilotBase:
         if not self.warm and v.t - self.boot_time >= self.warmup_s:
             self.warm = True
             self._became_warm()
-        if self.estimator.active and self.estimator.step(dt):
+        est = self.estimator
+        if est.active and est.step(dt, self._truth_velocity_local if est.moves else None):
             self._push_estimate()
         self._step_modes(dt)
         was_on_ground = v.on_ground

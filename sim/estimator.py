@@ -18,6 +18,11 @@ Model, per horizontal axis (the vertical axis uses the same processes, scaled by
                          short time scales, as an EKF's position follows its velocity;
                          the GNSS / vision correction pulls it back with time constant
                          tau_p; its stationary sigma is sigma_v tau_p sqrt(tau_v / (tau_p + tau_v)))
+    motion:             ep += -lag_pos_s v,  ev += -lag_vel_s a   (v, a: the true velocity
+                        and acceleration; to first order the estimate of a moment
+                        lag_pos_s / lag_vel_s ago, as a fusion whose measurement delay
+                        is not fully compensated reports it; only when the autopilot
+                        passes the truth's velocity to :meth:`EstimatorModel.step`)
     resets:             Poisson with rate ``reset_rate_hz``; a reset adds a jump drawn from
                         N(0, reset_sigma) to the position error and counts one reset
                         (PX4 sends the count in ODOMETRY.reset_counter, EKF2.cpp:1710-1712
@@ -38,6 +43,7 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -59,7 +65,9 @@ class EstimatorProfile:
     reported_pos_m / reported_vel_mps / reported_vert_m: the accuracy the autopilot
     reports (1 sigma; horizontal position, horizontal velocity, vertical position);
     gps_h_acc_m / gps_v_acc_m: GPS_RAW_INT accuracies; home_alt_corrections: PX4 corrects
-    its home altitude against GNSS (needs a GNSS, see :mod:`sim.px4`).
+    its home altitude against GNSS (needs a GNSS, see :mod:`sim.px4`); lag_pos_s /
+    lag_vel_s: the motion-correlated part, position error -lag_pos_s x velocity and
+    velocity error -lag_vel_s x acceleration (s). The OU processes are the rest.
     """
 
     name: str
@@ -78,11 +86,14 @@ class EstimatorProfile:
     gps_h_acc_m: float = 0.0
     gps_v_acc_m: float = 0.0
     home_alt_corrections: bool = False
+    lag_pos_s: float = 0.0
+    lag_vel_s: float = 0.0
 
     def __post_init__(self) -> None:
         for name in (
             "sigma_vel_mps", "tau_filter_s", "vertical_scale", "reset_rate_hz", "reset_sigma_m", "noise_pos_m",
             "noise_vel_mps", "reported_pos_m", "reported_vel_mps", "reported_vert_m", "gps_h_acc_m", "gps_v_acc_m",
+            "lag_pos_s", "lag_vel_s",
         ):  # fmt: skip
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0.0):
@@ -127,9 +138,22 @@ PROFILES: dict[str, EstimatorProfile] = {
     # p95 0.069, max 0.095 m. EKF2 *reports* much less: eph 0.0126 m, evh 0.0234 m/s, epv
     # 0.0092 m (medians), 3x and 4x below the truth, so this profile reports that too and a
     # margin built from the reported covariance under-covers the error as on the real one.
+    # Part of the error goes with the motion (least squares on the true velocity and its
+    # 0.1 s-smoothed acceleration, 95 % CIs from a 1 s block bootstrap): the position
+    # estimate lags, -0.017 (-0.023..-0.009) / -0.023 (-0.042..-0.005) s x velocity, and
+    # so does the velocity, -0.026 (-0.062..+0.006) / -0.084 (-0.122..-0.038) s x
+    # acceleration (north / east). They explain 7-22 % of the error's variance; the OU
+    # part is fitted to the rest (velocity rms 0.067 m/s, position 0.026 m per axis).
+    # lag_pos_s is 0.02, the axes' mean. The velocity's lag (0.055 s, the mean) is left
+    # at 0: the flavour's velocity loop is a fit to the velocity PX4 *reports*, which
+    # already lags as its estimate does, and adding it moved the emulator's identified
+    # loop further from PX4 SIH's (dead time 0.19 -> 0.25 s north; PX4 SIH on vision,
+    # through the service: 0.11 s). The velocity also read 2-4 % low (-0.021, CI
+    # -0.038..-0.004, north; -0.040, CI -0.083..+0.009, east), not modelled either.
     "vision": EstimatorProfile(
         "vision",
-        sigma_vel_mps=0.071,
+        sigma_vel_mps=0.067,
+        lag_pos_s=0.02,
         tau_vel_s=0.8,
         tau_filter_s=0.05,
         tau_pos_s=0.48,
@@ -224,7 +248,7 @@ class EstimatorModel:
     """The estimate's error, advanced on the simulated clock (see module docstring).
 
     ``pos_error`` / ``vel_error``: current error (estimate - truth) in local NED, m and
-    m/s; ``reset_count``: resets so far. The processes advance every ``UPDATE_S`` of
+    m/s, the OU part plus the motion part; ``reset_count``: resets so far. The processes advance every ``UPDATE_S`` of
     simulated time (the EKF's output changes smoothly; the exact OU update holds for any
     step), :meth:`step` accumulates the physics steps. Not thread-safe: the autopilot
     steps it.
@@ -238,20 +262,26 @@ class EstimatorModel:
         self._noise = _Normals(seed + 0x5EED)
         self.pos_error = [0.0, 0.0, 0.0]
         self.vel_error = [0.0, 0.0, 0.0]
+        self._ou_pos = [0.0, 0.0, 0.0]  # the OU part of the errors (the motion part is added on top)
+        self._ou_vel = [0.0, 0.0, 0.0]
         self._drive = [0.0, 0.0, 0.0]  # the OU processes before the low-pass
+        self._last_velocity: tuple[float, float, float] | None = None
         self._pending = 0.0
         self.reset_count = 0
-        self.active = self.profile.sigma_vel_mps > 0.0 or self.profile.reset_rate_hz > 0.0
         p = self.profile
+        self.active = p.sigma_vel_mps > 0.0 or p.reset_rate_hz > 0.0 or p.lag_pos_s > 0.0 or p.lag_vel_s > 0.0
         if self.active:  # start near the stationary distribution (the EKF has been running)
             sp = p.sigma_pos_m
             for i in range(3):
                 scale = 1.0 if i < 2 else p.vertical_scale
-                self._drive[i] = self.vel_error[i] = self._normals.next() * p.sigma_vel_mps * scale
-                self.pos_error[i] = self._normals.next() * sp * scale
+                self._drive[i] = self._ou_vel[i] = self.vel_error[i] = self._normals.next() * p.sigma_vel_mps * scale
+                self._ou_pos[i] = self.pos_error[i] = self._normals.next() * sp * scale
+        self.moves = self.active and (p.lag_pos_s > 0.0 or p.lag_vel_s > 0.0)  #: has a motion part
 
-    def step(self, dt: float) -> bool:
-        """Advance by ``dt`` s (> 0); True when the errors changed (every ``UPDATE_S``)."""
+    def step(self, dt: float, velocity: Callable[[], tuple[float, float, float]] | None = None) -> bool:
+        """Advance by ``dt`` s (> 0); True when the errors changed (every ``UPDATE_S``).
+        ``velocity``: the true velocity (local NED, m/s), asked for at each update, for
+        the motion part (None: the vehicle taken as still)."""
         if not self.active:
             return False
         self._pending += dt
@@ -264,7 +294,7 @@ class EstimatorModel:
         drive = math.sqrt(1.0 - decay * decay)
         tf = p.tau_filter_s
         sigma_xy = p.drive_sigma
-        drives, vel, pos = self._drive, self.vel_error, self.pos_error
+        drives, vel, pos = self._drive, self._ou_vel, self._ou_pos
         k_pos = dt / p.tau_pos_s
         for i in range(3):
             sigma = sigma_xy if i < 2 else sigma_xy * p.vertical_scale
@@ -277,7 +307,26 @@ class EstimatorModel:
             self.reset_count += 1
             pos[0] += normal() * p.reset_sigma_m
             pos[1] += normal() * p.reset_sigma_m
+        if self.moves and velocity is not None:
+            v = velocity()
+            last = self._last_velocity if self._last_velocity is not None else v
+            self._last_velocity = v
+        else:  # no truth given: the vehicle taken as still (and no acceleration from the switch)
+            v = last = (0.0, 0.0, 0.0)
+            self._last_velocity = None
+        for i in range(3):
+            self.pos_error[i] = pos[i] - p.lag_pos_s * v[i]
+            self.vel_error[i] = vel[i] - p.lag_vel_s * (v[i] - last[i]) / dt
         return True
+
+    def shift(self, north_m: float, east_m: float) -> None:
+        """Move the position error by (north_m, east_m) at once; the OU part keeps it and
+        decays it as any error. A stand-in for an EKF jump, not counted as a reset (the
+        reset counter is what a real reset changes). The autopilot's loops see it at the
+        next update (every ``UPDATE_S``)."""
+        for i, d in enumerate((north_m, east_m)):
+            self._ou_pos[i] += d
+            self.pos_error[i] += d
 
     def sample_noise(self) -> tuple[float, float, float, float, float, float]:
         """White noise for one reported sample: (n, e, d) m and (vn, ve, vd) m/s."""

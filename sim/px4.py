@@ -238,11 +238,17 @@ VEHICLE_MAPPING: dict[str, VehicleMapping] = {
     "SIM_SP_DELAY": VehicleMapping("vel_delay_s", float, float),
 }
 
-#: The closed velocity loop identified on PX4 SITL + SIH (MAVSDK telemetry vs setpoints,
-#: /work/runs/px4-sysid1): a PI loop (P 1.9 1/s, I 0.3 1/s^2; PX4's defaults are 1.8 / 0.4)
-#: against drag 0.96 1/s with a 0.25 s dead time; ``fit_velocity_response`` gives
-#: tau ~0.5 s, delay ~0.2 s, gain ~0.74 on it, as on the SITL (tests/sim/test_identification.py).
-IDENTIFIED_LOOP: dict[str, float] = {"vel_tau_xy": 1.0 / 1.9, "vel_i_xy": 0.3, "drag_xy": 0.96, "vel_delay_s": 0.25}
+#: The closed velocity loop identified on PX4 SITL + SIH through the service
+#: (``haptic-cbf identify``'s programme, MAVSDK telemetry vs setpoints, EKF2 on the vision
+#: bridge; two flights on 2026-12-25: north tau 0.71-0.75 s, dead time 0.11 s, gain
+#: 0.83-0.84; east 0.63-0.64 s, 0.13-0.15 s, 0.79-0.80): a PI loop (P 1.5 1/s, I 0.3 1/s^2;
+#: PX4's defaults are 1.8 / 0.4) against drag 0.6 1/s with a 0.17 s dead time, fitted on a
+#: grid of the four in lockstep (two seeds each): ``fit_velocity_response`` gives north
+#: 0.73 s / 0.12 s / 0.85 and east 0.62 s / 0.15 s / 0.81 on it. The loop before (P 1.9,
+#: drag 0.96, 0.25 s: tau 0.51 s, dead time 0.19 s, gain 0.74) was fitted to an earlier
+#: SIH flight (/work/runs/px4-sysid1, no longer on this machine) that today's build did not
+#: reproduce, on either estimator (a GNSS flight the same day: 0.93 / 0.54 s, 0.06 / 0.17 s).
+IDENTIFIED_LOOP: dict[str, float] = {"vel_tau_xy": 1.0 / 1.5, "vel_i_xy": 0.3, "drag_xy": 0.6, "vel_delay_s": 0.17}
 
 # COM_OBL_RC_ACT 3..7 and NAV_RCL_ACT values -> the mode (or pseudo-mode) they give
 _ACTION_TERMINATE = -1

@@ -40,7 +40,7 @@ Tables::
     set_failsafe_params = true       # make the offboard-loss failsafe hold (else refuse if it does not)
     offboard_loss_timeout_s = 0.5    # COM_OF_LOSS_T (PX4) / GUID_TIMEOUT (ArduPilot) set or required
     velocity_tau_s = 0.5             # optional: the identified velocity loop (haptic-cbf identify);
-    velocity_delay_s = 0.2           #   default per autopilot (PX4 0.51 / 0.19 s, ArduPilot 0.46 / 0.32 s)
+    velocity_delay_s = 0.2           #   default per autopilot (PX4 0.69 / 0.12 s, ArduPilot 0.46 / 0.32 s)
 
     [placement]                      # where the map lies in the autopilot's local frame
     mode = "start-pose"              # start-pose | local | geodetic

@@ -193,7 +193,9 @@ def test_a_5_s_link_cut_ends_holding_and_nothing_moves_after(hallway, autopilot:
     moved = float(np.hypot(*(np.ptp(flight.column("north")[after]), np.ptp(flight.column("east")[after]))))
     print(f"{autopilot} cut {direction}: hold mode +{hold_mode:.2f} s, stopped +{stopped:.2f} s, moved {moved:.3f} m")
     assert min(hold_mode, stopped) <= 1.5
-    assert moved < 0.25  # holding (the estimate drifts a little): not the stale 0.6 m/s (2.1 m)
+    # holding, not flying the stale 0.6 m/s (2.1 m): PX4 SIH's Hold wandered 0.20-0.60 m here
+    # (tests/sitl, README), ArduCopter's BRAKE 0.03-0.06 m
+    assert moved < (0.7 if autopilot == "px4" else 0.25)
     assert flight.modes.at(end) in HOLDING[autopilot]
 
 
@@ -315,10 +317,12 @@ def test_a_restart_in_flight_inside_the_margin_resumes_and_backs_out(  # type: i
     emulator: dict[str, object] = {"boot_position": (1.0, 0.3)}
     if autopilot == "px4":
         emulator["estimator"] = replace(PROFILES["vision"], name="vision-without-error", sigma_vel_mps=0.0,
-                                        noise_pos_m=0.0, noise_vel_mps=0.0)  # fmt: skip
+                                        noise_pos_m=0.0, noise_vel_mps=0.0, lag_pos_s=0.0)  # fmt: skip
 
     async def scenario(flight: Flight) -> None:
-        await wait_until(lambda: flight.column("clearance")[-1] > 0.3, 20.0, "the vehicle to back out of the margin")
+        # out of the margins (estimator 0.07 m + margin_m 0.10 m) with room; the filter leaves
+        # it where its second-order barrier settles (0.29 m on PX4's loop as identified)
+        await wait_until(lambda: flight.column("clearance")[-1] > 0.25, 20.0, "the vehicle to back out of the margin")
         flight.mark("out")
         await asyncio.sleep(1.0)
 
@@ -445,7 +449,7 @@ def test_deep_in_a_barrier_the_way_out_is_slow_and_reported_once(hallway) -> Non
         await asyncio.sleep(1.0)
         flight.mark("jump")
         with flight.emulator.lock:
-            flight.emulator.autopilot.estimator.pos_error[1] -= 0.8
+            flight.emulator.autopilot.estimator.shift(0.0, -0.8)
         await asyncio.sleep(3.0)
 
     flight = run_flight(

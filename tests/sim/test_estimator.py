@@ -93,9 +93,10 @@ def test_gps_sih_statistics_match_the_measured_ekf() -> None:
 
 def test_vision_statistics_match_the_measured_ekf_and_report_less() -> None:
     """PX4 SIH's EKF2 on the external-vision bridge (EV_CTRL 15, ulog of a 57 s hallway flight):
-    position sd 0.017 / 0.035 m per axis (rms 0.028), velocity 0.040 / 0.092 m/s (rms 0.071),
-    1/e times 0.7-1.7 s; velocity-error increments 0.016 / 0.040 / 0.087 m/s over 0.04 / 0.2
-    / 1 s. It reported eph 0.0126 m and evh 0.0234 m/s: 3x and 4x below its real error."""
+    position sd 0.017 / 0.035 m per axis (rms 0.028; 0.026 without the motion part, which a
+    still vehicle does not have), velocity 0.040 / 0.092 m/s (rms 0.071; 0.067), 1/e times
+    0.7-1.7 s; velocity-error increments 0.016 / 0.040 / 0.087 m/s over 0.04 / 0.2 / 1 s.
+    It reported eph 0.0126 m and evh 0.0234 m/s: 3x and 4x below its real error."""
     prof = PROFILES["vision"]
     sv, sp, tv, tp, increments = horizontal_statistics(prof, 120.0, 4, (0.04, 0.2, 1.0))
     print(f"velocity sigma {sv:.3f} m/s tau {tv:.2f} s; position sigma {sp:.4f} m "
@@ -110,6 +111,57 @@ def test_vision_statistics_match_the_measured_ekf_and_report_less() -> None:
     assert prof.reported_pos_m == 0.0126 and prof.reported_vel_mps == 0.0234
     assert true_horizontal / prof.reported_pos_m > 2.5
     assert math.sqrt(2.0) * sv / prof.reported_vel_mps > 3.5
+
+
+def test_the_motion_part_lags_the_truth_as_given() -> None:
+    """No OU part: at a steady 1 m/s the position reads lag_pos_s x 1 m behind; during a
+    2 m/s^2 ramp the velocity reads lag_vel_s x 2 m/s behind (hand-worked)."""
+    prof = EstimatorProfile("lag only", lag_pos_s=0.02, lag_vel_s=0.055)
+    m = EstimatorModel(prof, seed=0)
+    assert m.active and m.moves
+    velocity = [1.0, 0.0, 0.0]
+    for _ in range(10):
+        m.step(DT, lambda: (velocity[0], velocity[1], velocity[2]))
+    assert m.pos_error == pytest.approx([-0.02, 0.0, 0.0]) and m.vel_error == pytest.approx([0.0, 0.0, 0.0])
+    for _ in range(20):  # 2 m/s^2 east, sampled at each 0.02 s update
+        velocity[1] += 2.0 * DT
+        m.step(DT, lambda: (velocity[0], velocity[1], velocity[2]))
+    assert m.vel_error == pytest.approx([0.0, -0.11, 0.0], abs=1e-9)
+    assert m.pos_error == pytest.approx([-0.02, -0.02 * velocity[1], 0.0], abs=1e-9)
+    m.step(0.03)  # no velocity given: the vehicle taken as still, the motion part gone
+    assert m.pos_error == pytest.approx([0.0, 0.0, 0.0]) and m.vel_error == pytest.approx([0.0, 0.0, 0.0])
+    assert not EstimatorModel(PROFILES["gps-sih"]).moves
+    m.shift(0.3, -0.8)  # an EKF jump stands in the OU part, not counted as a reset
+    assert m.pos_error[:2] == pytest.approx([0.3, -0.8]) and m.reset_count == 0
+    m.step(0.03)  # then the correction pulls it back, 0.03 s / tau_pos_s (1 s) of it per update
+    assert m.pos_error[:2] == pytest.approx([0.3 * 0.97, -0.8 * 0.97], abs=1e-9)
+    with pytest.raises(EmulatorConfigError, match="lag_pos_s must be >= 0"):
+        EstimatorProfile("bad", lag_pos_s=-0.01)
+
+
+def test_the_vision_profiles_motion_part_is_recovered_as_it_was_measured() -> None:
+    """The same least squares as on the PX4 SIH log (error on the true velocity and the
+    acceleration), on the vision profile flown through a weave of 0.6-1.1 m/s: it recovers
+    lag_pos_s 0.02, which the log measured at 0.017 / 0.023 s (north / east), and no
+    velocity lag (the log's 0.026 / 0.084 s is in the loop's fit already: sim/estimator.py)."""
+    t_all, pos_err, vel_err, vel, acc = [], [], [], [], []
+    for seed in range(4):
+        m = EstimatorModel("vision", seed=seed)
+        for k in range(round(120.0 / DT)):
+            t = k * DT
+            v = (0.85 + 0.25 * math.sin(0.9 * t), 0.6 * math.sin(0.5 * t + seed), 0.0)
+            if m.step(DT, lambda v=v: v):  # type: ignore[misc]
+                t_all.append(t)
+                pos_err.append(m.pos_error[:2])
+                vel_err.append(m.vel_error[:2])
+                vel.append(v[:2])
+                acc.append((0.225 * math.cos(0.9 * t), 0.3 * math.cos(0.5 * t + seed)))
+    pe, ve, vv, aa = (np.array(x).reshape(-1) for x in (pos_err, vel_err, vel, acc))
+    x = np.column_stack([np.ones_like(vv), vv, aa])
+    lag_pos = -np.linalg.lstsq(x, pe, rcond=None)[0][1]
+    lag_vel = -np.linalg.lstsq(x, ve, rcond=None)[0][2]
+    print(f"lag_pos {lag_pos:.4f} s, lag_vel {lag_vel:.4f} s")
+    assert lag_pos == pytest.approx(0.02, abs=0.006) and lag_vel == pytest.approx(0.0, abs=0.02)
 
 
 def test_ardupilot_is_centimetre_grade() -> None:

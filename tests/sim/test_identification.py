@@ -1,54 +1,44 @@
 """The emulator's identified velocity loop against the real SITLs.
 
-The same velocity-step programme as /work/notes/sysid_flight.py (MAVSDK against PX4 SITL +
-SIH and ArduCopter SITL; data in /work/runs/{px4,ap}-sysid1/sysid.csv) is flown through
-the emulator's MAVLink interface in lockstep: setpoints at 50 Hz, LOCAL_POSITION_NED at
-50 Hz, each flavour with its defaults (PX4: the vision estimator; ArduPilot: its SITL's).
-``fit_velocity_response`` (companion.vehicle_model) identifies a FOPDT from both; tau,
-delay and gain must agree within about 20 %. Run with ``-s`` to see the table.
+``haptic-cbf identify``'s step programme (:data:`companion.service.identify.STEPS`) was
+flown through the service against PX4 SITL + SIH (EKF2 on the vision bridge, two flights)
+and ArduCopter SITL on 2026-12-25 (/tmp/vid/ident.py there: ``run_identify`` against
+``tests/sitl``'s ``start_px4`` / ``start_ardupilot``). Here the same programme is flown
+through the emulator's MAVLink interface in lockstep: setpoints at 50 Hz,
+LOCAL_POSITION_NED at 50 Hz, each flavour with its defaults (PX4: the vision estimator;
+ArduPilot: its SITL's). ``fit_velocity_response`` (companion.vehicle_model) identifies a
+FOPDT from both; tau, delay and gain must agree within about 20 %. Run with ``-s`` to see
+the table.
 
-With PX4's SIH-grade estimator ("gps-sih", as in the SITL flight) the fit scatters from
-flight to flight (its 0.2 m/s, 3 s correlated velocity error acts through the drag as a
-disturbance of the same size as the steps' response): the SITL's one flight is one draw
-of that. The mean over a few seeds is compared with a looser bound.
+With PX4's GNSS-grade estimator ("gps-sih") the fit scatters from flight to flight (its
+0.2 m/s, 3 s correlated velocity error acts through the drag as a disturbance of the same
+size as the steps' response): the SITL's one GNSS flight is one draw of that. The median
+over a few seeds is compared with a looser bound.
 """
 
 from __future__ import annotations
 
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest
 from conftest import M, MavClient, step_until
 
+from companion.service.identify import STEPS
 from companion.vehicle_model import VelocityFit, fit_velocity_response
 from sim.emulator import Emulator, EmulatorConfig
 
-#: (north, east) m/s, seconds: sysid_flight.py's programme
-STEPS = [(0, 0, 3), (1, 0, 4), (0, 0, 4), (-1, 0, 4), (0, 0, 4), (0, 1, 4), (0, 0, 4), (0, -1, 4), (0, 0, 4),
-         (2, 0, 3), (0, 0, 4), (-2, 0, 3), (0, 0, 4)]  # fmt: skip
-#: fit_velocity_response on the SITL flights (tau s, delay s, gain), per axis; recomputed
-#: from the CSVs when they are on this machine
+#: fit_velocity_response on the SITL flights through the service (tau s, delay s, gain), per
+#: axis: PX4 the mean of its two vision flights (north 0.75 / 0.71 s, 0.11 / 0.11 s, 0.84 /
+#: 0.83; east 0.64 / 0.63 s, 0.13 / 0.15 s, 0.79 / 0.80), ArduCopter its one flight
 SITL = {
-    "px4": {"north": (0.514, 0.19, 0.741), "east": (0.515, 0.19, 0.661)},
-    "ardupilot": {"north": (0.494, 0.35, 1.010), "east": (0.427, 0.29, 1.001)},
+    "px4": {"north": (0.73, 0.11, 0.835), "east": (0.635, 0.14, 0.795)},
+    "ardupilot": {"north": (0.44, 0.28, 1.01), "east": (0.49, 0.35, 1.01)},
 }
-CSV = {"px4": Path("/work/runs/px4-sysid1/sysid.csv"), "ardupilot": Path("/work/runs/ap-sysid1/sysid.csv")}
+#: PX4 SIH on its GNSS (EKF2's default fusion), one flight the same day
+SITL_GPS = {"north": (0.93, 0.06, 0.86), "east": (0.54, 0.17, 0.78)}
 ESTIMATOR: dict[str, str | None] = {"px4": None, "ardupilot": None}  # the flavours' defaults
 VEL_YAW = 0b1001_1100_0111  # velocity + yaw
-
-
-def sitl_fits(autopilot: str) -> dict[str, tuple[float, float, float]]:
-    path = CSV[autopilot]
-    if not path.exists():
-        return SITL[autopilot]
-    d = np.genfromtxt(path, delimiter=",", names=True)
-    out = {}
-    for axis, sp, v in (("north", "sp_n", "vn"), ("east", "sp_e", "ve")):
-        f = fit_velocity_response(d["t"], d[sp], d[v])
-        out[axis] = (f.response.tau_s, f.response.delay_s, f.gain)
-    return out
 
 
 def fly_steps(autopilot: str, estimator: str | None = None, seed: int = 0) -> dict[str, VelocityFit]:
@@ -81,7 +71,7 @@ def fly_steps(autopilot: str, estimator: str | None = None, seed: int = 0) -> di
         if autopilot == "px4":
             c.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0)
         rows: list[tuple[float, float, float, float, float]] = []
-        for n, e, dur in STEPS:
+        for dur, n, e in STEPS:
             sp[0], sp[1] = float(n), float(e)
             for i in range(round(dur / emu.dt)):
                 if i % 4 == 0:  # 50 Hz
@@ -121,7 +111,7 @@ def test_identified_loop_matches_the_sitl(autopilot: str) -> None:
     of 0.19-0.24 s), so PX4's is the median of three flights. ArduPilot's is centimetre-grade."""
     seeds = (0, 1, 2) if autopilot == "px4" else (0,)
     runs = [fly_steps(autopilot, seed=seed) for seed in seeds]
-    sitl = sitl_fits(autopilot)
+    sitl = SITL[autopilot]
     for seed, fits in zip(seeds, runs, strict=True):
         table(autopilot, f"default estimator, seed {seed}", sitl, fits)
     for axis in ("north", "east"):
@@ -138,22 +128,18 @@ def test_identified_loop_matches_the_sitl(autopilot: str) -> None:
 
 
 def test_px4_with_the_sih_estimator_scatters_around_the_sitl() -> None:
-    """The median of five flights with the SIH-grade estimator. Ten seeds gave: north tau
-    0.45-0.58 s (median 0.51, SITL 0.51), gain 0.70-0.80 (0.74, SITL 0.74); east, which has
-    only the four 1 m/s steps, tau 0.56-0.84 s (median 0.64, SITL 0.52) and gain 0.70-0.85
-    (0.80, SITL 0.66): the emulator's east fit is biased slow and high by ~25 % under this
-    estimator, which the SITL's east axis (with the larger EKF error) was not. Not
-    understood; the bound here is the scatter, not the agreement."""
-    sitl = sitl_fits("px4")
+    """Five flights with the GNSS-grade estimator scatter widely (2026-12-25: north tau
+    0.65-1.08 s, delay 0.02-0.14 s, gain 0.75-0.99; east 0.51-0.72 s, 0.12-0.18 s,
+    0.82-0.86); the SITL's one GNSS flight (north 0.93 s / 0.06 s / 0.86, east 0.54 s /
+    0.17 s / 0.78) is one draw of that. The test: each of its figures lies within the
+    five flights' range, widened by 10 %. The bound is the scatter, not an agreement."""
+    sitl = SITL_GPS
     runs = [fly_steps("px4", "gps-sih", seed) for seed in range(5)]
     for seed, fits in enumerate(runs):
         table("px4", f"gps-sih estimator, seed {seed}", sitl, fits)
     for axis in ("north", "east"):
-        tau, delay, gain = sitl[axis]
-        med_tau = float(np.median([r[axis].response.tau_s for r in runs]))
-        med_delay = float(np.median([r[axis].response.delay_s for r in runs]))
-        med_gain = float(np.median([r[axis].gain for r in runs]))
-        print(f"  {axis} median of 5: tau {med_tau:.3f}, delay {med_delay:.2f}, gain {med_gain:.3f}")
-        assert med_tau == pytest.approx(tau, rel=0.45)
-        assert med_delay == pytest.approx(delay, rel=0.35)
-        assert med_gain == pytest.approx(gain, rel=0.3)
+        for figure, seen in zip(("tau", "delay", "gain"), sitl[axis], strict=True):
+            flown = [r[axis].response.tau_s if figure == "tau" else r[axis].response.delay_s if figure == "delay"
+                     else r[axis].gain for r in runs]  # fmt: skip
+            print(f"  {axis} {figure}: SITL {seen:.3f}, emulator {min(flown):.3f}-{max(flown):.3f}")
+            assert 0.9 * min(flown) <= seen <= 1.1 * max(flown), (axis, figure)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ from conftest import M, MavClient, acks, fly_to_hover, step_until, texts
 
 from companion.maps import Map
 from sim.emulator import Emulator, EmulatorConfig
+from sim.estimator import PROFILES
 from sim.px4 import Mode, PX4Autopilot, rtl_altitude
 from sim.vehicle import Setpoint
 
@@ -252,6 +254,37 @@ def test_gps_sih_estimate_drifts_from_the_truth_and_resets_are_counted(hallway: 
     finally:
         c.close()
         emu.close()
+
+
+def test_the_vision_estimate_lags_the_truth_in_flight(hallway: Map) -> None:
+    """The PX4 flavour hands the truth's velocity to its estimator: flying 1 m/s north on the
+    vision profile, the estimate reads lag_pos_s x 1 m behind the truth, against the same
+    flight (same seed, same OU draws) with the motion part taken out (PX4 SIH's log:
+    0.017-0.023 s; sim/estimator.py)."""
+    vision = PROFILES["vision"]
+    gaps: list[float] = []
+    for profile in (vision, replace(vision, name="vision-still", lag_pos_s=0.0, lag_vel_s=0.0)):
+        emu = Emulator(EmulatorConfig(map=hallway, airborne=True, fixed_altitude=True, estimator=profile, seed=7,
+                                      boot_position=(1.0, 1.0), params={"SIM_CRASH_SPD": 50.0}),
+                       listen=["udp://127.0.0.1:0"])  # fmt: skip
+        c = MavClient(emu.endpoint_addresses()[0])
+        try:
+            into_offboard(emu, c, vn=1.0)
+            errors = []
+            for i in range(round(3.0 / emu.dt)):
+                if i % 10 == 0:
+                    velocity_sp(c, 1.0, 0.0)
+                emu.step()
+                c.drain()
+                if i % 20 == 0:
+                    errors.append(emu.estimate_local()[0] - emu.truth_local()[0])
+            assert emu.truth_local()[3] == pytest.approx(1.0, abs=0.1)
+            gaps.append(float(np.mean(errors)))
+        finally:
+            c.close()
+            emu.close()
+    print(f"estimate - truth, north: {gaps[0]:+.4f} m with the motion part, {gaps[1]:+.4f} m without")
+    assert gaps[0] - gaps[1] == pytest.approx(-0.02, abs=0.004)
 
 
 def test_home_altitude_is_corrected_in_jumps_in_the_first_120_s(hallway: Map) -> None:

@@ -19,9 +19,11 @@ Sources: the PX4 tree at 02e73e3b (``src/...`` paths below) and the PX4 SITL + S
 - Accuracy: ODOMETRY carries the EKF's position and velocity variances (``pose_covariance[0,
   6]``, ``velocity_covariance[0, 6]``, ``mavlink/streams/ODOMETRY.hpp:114-135``), 30 Hz by
   default on the onboard link; ESTIMATOR_STATUS.pos_horiz_accuracy at 1 Hz.
-- Velocity loop (identified here, ``haptic-cbf identify`` on SIH, MAVSDK telemetry at 50 Hz):
-  tau 0.51 s, dead time 0.19 s; no shaping of offboard velocity setpoints
-  (``mc_pos_control``: velocity PID P 1.8 / I 0.4 / D 0.2).
+- Velocity loop (identified here, ``haptic-cbf identify`` on SIH, MAVSDK telemetry at 50 Hz,
+  EKF2 on the vision bridge, two flights on 2026-12-25): tau 0.69 s (0.63-0.75 over the
+  axes and flights), dead time 0.12 s (0.11-0.15); no shaping of offboard velocity
+  setpoints (``mc_pos_control``: velocity PID P 1.8 / I 0.4 / D 0.2). An earlier
+  identification gave 0.51 s / 0.19 s, which today's build did not reproduce.
 - Arm late: on SIH, arming right after health gave the worst estimator divergence; 15 s of
   settling gave good flights (``../shared/sitl/px4-sih/README.md``, fact 8).
 """
@@ -61,7 +63,7 @@ PX4 = AutopilotQuirks(
     hold_mode="HOLD",
     hold_modes=frozenset({"HOLD"}),
     landing_modes=frozenset({"LAND", "PRECLAND", "RETURN"}),
-    velocity=VelocityResponse(tau_s=0.51, delay_s=0.19),
+    velocity=VelocityResponse(tau_s=0.69, delay_s=0.12),
     settle_s=15.0,
     streams=(
         Stream("LOCAL_POSITION_NED", 32, 0.0, why="position and velocity"),
