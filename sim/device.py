@@ -22,6 +22,10 @@ PRF's pilots are unchanged). It measures how far a finding lies from the pilot f
 for instance how much faster CBF's pilots would have to fly for T_trial CBF < PRF, which
 no cue in the model can bring about (a cue only slows a pilot or draws its eyes).
 
+The table also gives, per device, CBF's T_trial mean over subjects and the range it would
+have had to lie in for T_trial's pattern at that point's spread (:class:`sim.findings.PatternCheck`),
+and its closing lines count the devices whose means keep each pattern's necessary order.
+
 Each point costs about a third of a default study (96 CBF trials, 17-20 s on 2 cores
 here); the default grid (6 x 3 points, the paper's super-ellipse) about 6-7 minutes.
 """
