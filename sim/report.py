@@ -173,10 +173,6 @@ def crash_anatomy(df: pd.DataFrame, conditions: Sequence[str], notice_n: float |
     return lines
 
 
-#: the Tukey-pattern metrics' names and units in the report
-_PATTERN_METRICS = {"d_total": ("D_total", "m"), "t_trial": ("T_trial", "s")}
-
-
 def _pattern_lines(findings: Sequence[Finding]) -> list[str]:
     """For each Tukey pattern this run misses, what it would have needed of the means
     (:class:`sim.findings.PatternCheck`): the order of the condition means, when this run
@@ -187,7 +183,7 @@ def _pattern_lines(findings: Sequence[Finding]) -> list[str]:
         c = f.check
         if c is None or f.reproduced:
             continue
-        name, unit = _PATTERN_METRICS.get(f.key, (f.key, ""))
+        name, unit = _LABELS.get(f.key, (f.key, ""))
         means = ", ".join(f"{k} {m:.2f}" for k, m in c.means.items())
         text = f"- {name} (this run's means {means} {unit}): "
         if not c.order_met:
